@@ -1,0 +1,260 @@
+"""The 3DGS scene model of DualDiff3D (paper §Preliminary / §DualDiff3D): nerfstudio's splatfacto Gaussians,
+rendered through ``dualdiff3d_ns.rasterize.rasterization`` so the same model trains on gsplat (CUDA) or on our
+pure-torch rasterizer (CPU), initialised from random points inside the training frustums (the paper's fair
+comparison) or from SfM points.
+
+It subclasses ``SplatfactoModel`` so nerfstudio's tools (ns-export gaussian-splat, ns-viewer, ns-eval) treat it as a
+Gaussian-splatting model; what differs from splatfacto: no hard-coded ``.cuda()`` (the device comes from the
+parameters), the rasterizer backend is a config choice, LPIPS is built lazily from offline weights and kept out of
+the checkpoint, and pseudo-views of the RRO loop get the confidence-weighted loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Literal, Optional, Tuple, Type, Union
+
+import torch
+from gsplat.strategy import DefaultStrategy
+from pytorch_msssim import SSIM
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.models.splatfacto import (
+    SplatfactoModel,
+    SplatfactoModelConfig,
+    RGB2SH,
+    get_viewmat,
+    num_sh_bases,
+    random_quat_tensor,
+)
+from nerfstudio.utils.colors import get_color
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from dualdiff3d_ns.perceptual import ensure_backbone
+from dualdiff3d_ns.rasterize import rasterization
+
+
+@dataclass
+class DualDiff3DModelConfig(SplatfactoModelConfig):
+    """3DGS of DualDiff3D. Densification, learning rates and the resolution schedule are splatfacto's defaults."""
+
+    _target: Type = field(default_factory=lambda: DualDiff3DModel)
+    rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
+    """auto: gsplat on CUDA when its extension loads, else the pure-torch rasterizer; torch works on any device."""
+    random_init: bool = True
+    """True: random points inside the training frustums' bounding box (the paper's default); False: SfM points
+    from the dataparser (falls back to random when it provides none)."""
+    num_random: int = 10000
+    """Number of random initial Gaussians (random_init)."""
+    init_opacity: float = 0.1
+    """Initial opacity of every Gaussian (activated value)."""
+
+
+class DualDiff3DModel(SplatfactoModel):
+    """Splatfacto's Gaussians with a device-agnostic renderer; see the module docstring."""
+
+    config: DualDiff3DModelConfig
+
+    # ------------------------------------------------------------------ set-up
+    def populate_modules(self) -> None:
+        means, colors = self._initial_points()
+        distances, _ = self.k_nearest_sklearn(means, 3)
+        avg_dist = torch.from_numpy(distances).float().mean(dim=-1, keepdim=True).clamp_min(1e-7)
+        num_points = means.shape[0]
+        dim_sh = num_sh_bases(self.config.sh_degree)
+        if colors is not None:
+            features_dc = RGB2SH(colors) if self.config.sh_degree > 0 else torch.logit(colors, eps=1e-10)
+        else:
+            features_dc = torch.rand(num_points, 3)
+        self.gauss_params = torch.nn.ParameterDict(
+            {
+                "means": torch.nn.Parameter(means),
+                "scales": torch.nn.Parameter(torch.log(avg_dist.repeat(1, 3))),
+                "quats": torch.nn.Parameter(random_quat_tensor(num_points)),
+                "features_dc": torch.nn.Parameter(features_dc),
+                "features_rest": torch.nn.Parameter(torch.zeros(num_points, dim_sh - 1, 3)),
+                "opacities": torch.nn.Parameter(torch.logit(self.config.init_opacity * torch.ones(num_points, 1))),
+            }
+        )
+        self.camera_optimizer = self.config.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
+
+        from torchmetrics.image import PeakSignalNoiseRatio
+
+        self.psnr = PeakSignalNoiseRatio(data_range=1.0)
+        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        # Perceptual networks live outside the module tree: built on first use from offline weights, never
+        # written into scene checkpoints.
+        self._perceptual: Dict[str, torch.nn.Module] = {}
+        self.step = 0
+        self.crop_box = None
+        if self.config.background_color == "random":
+            self.background_color = torch.tensor([0.1490, 0.1647, 0.2157])  # viser's background, for eval only
+        else:
+            self.background_color = get_color(self.config.background_color)
+        if self.config.use_bilateral_grid:
+            raise ValueError("use_bilateral_grid is not supported by dualdiff3d (sparse views cannot constrain it)")
+
+        self.strategy = DefaultStrategy(
+            prune_opa=self.config.cull_alpha_thresh,
+            grow_grad2d=self.config.densify_grad_thresh,
+            grow_scale3d=self.config.densify_size_thresh,
+            grow_scale2d=self.config.split_screen_size,
+            prune_scale3d=self.config.cull_scale_thresh,
+            prune_scale2d=self.config.cull_screen_size,
+            refine_scale2d_stop_iter=self.config.stop_screen_size_at,
+            refine_start_iter=self.config.warmup_length,
+            refine_stop_iter=self.config.stop_split_at,
+            reset_every=self.config.reset_alpha_every * self.config.refine_every,
+            refine_every=self.config.refine_every,
+            pause_refine_after_reset=self.num_train_data + self.config.refine_every,
+            absgrad=self.config.use_absgrad,
+            revised_opacity=False,
+            verbose=False,
+        )
+        self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
+
+    def _initial_points(self) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """(means [N,3], colours in [0,1] [N,3] or None)."""
+        has_sfm = self.seed_points is not None and self.seed_points[0].shape[0] > 0
+        if not self.config.random_init and has_sfm:
+            assert self.seed_points is not None
+            means = self.seed_points[0].float().cpu()
+            colors = self.seed_points[1].float().cpu() / 255.0 if self.seed_points[1].shape[0] > 0 else None
+            CONSOLE.log(f"Initialising {means.shape[0]} Gaussians from SfM points")
+            return means, colors
+        if not self.config.random_init:
+            CONSOLE.log("[yellow]random_init=False but the dataparser gave no SfM points: using random points")
+        lo, hi = self.init_bounds()
+        generator = torch.Generator().manual_seed(0)
+        means = lo + (hi - lo) * torch.rand(self.config.num_random, 3, generator=generator)
+        CONSOLE.log(f"Initialising {self.config.num_random} random Gaussians in the box {lo.tolist()} .. {hi.tolist()}")
+        return means, None
+
+    def init_bounds(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Box for random init: the training frustums' bounding box when the dataparser gives it, else the scene box."""
+        aabb = None
+        if self.kwargs.get("metadata") is not None:
+            aabb = self.kwargs["metadata"].get("init_aabb")
+        if aabb is None:
+            aabb = self.scene_box.aabb
+        aabb = torch.as_tensor(aabb, dtype=torch.float32).reshape(2, 3)
+        return aabb[0], aabb[1]
+
+    def perceptual(self, net: Literal["alex", "vgg"] = "alex") -> torch.nn.Module:
+        """LPIPS (torchmetrics, as ns-eval reports it), built from offline ImageNet weights on first use."""
+        if net not in self._perceptual:
+            ensure_backbone("alexnet" if net == "alex" else "vgg16")
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            metric = LearnedPerceptualImagePatchSimilarity(net_type=net, normalize=True)
+            self._perceptual[net] = metric.to(self.device).eval()
+        return self._perceptual[net]
+
+    @property
+    def lpips(self) -> torch.nn.Module:  # splatfacto's metric code calls self.lpips(...)
+        return self.perceptual("alex")
+
+    def perceptual_loss(self) -> torch.nn.Module:
+        """Differentiable LPIPS-alex (the ``lpips`` package) for the η·LPIPS term of pseudo-views; inputs in [0,1]."""
+        if "loss_alex" not in self._perceptual:
+            ensure_backbone("alexnet")
+            import lpips
+
+            net = lpips.LPIPS(net="alex", verbose=False).to(self.device).eval()
+            for p in net.parameters():
+                p.requires_grad_(False)
+            self._perceptual["loss_alex"] = net
+        return self._perceptual["loss_alex"]
+
+    @property
+    def device(self) -> torch.device:
+        return self.gauss_params["means"].device
+
+    # ------------------------------------------------------------------ rendering
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+        if not isinstance(camera, Cameras):
+            raise TypeError(f"get_outputs expects a Cameras object, got {type(camera).__name__}")
+        if self.training:
+            if camera.shape[0] != 1:
+                raise ValueError("training renders one camera at a time")
+            camera_to_world = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            camera_to_world = camera.camera_to_worlds
+
+        if self.crop_box is not None and not self.training:
+            crop_ids = self.crop_box.within(self.means).squeeze()
+            if crop_ids.sum() == 0:
+                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+        else:
+            crop_ids = None
+        params = {name: (p if crop_ids is None else p[crop_ids]) for name, p in self.gauss_params.items()}
+        colors = torch.cat((params["features_dc"][:, None, :], params["features_rest"]), dim=1)
+
+        scale_fac = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale_fac)
+        viewmat = get_viewmat(camera_to_world).to(self.device)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale_fac)
+
+        render_mode = "RGB+ED" if (self.config.output_depth_during_training or not self.training) else "RGB"
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors = torch.sigmoid(colors).squeeze(1)
+            sh_degree = None
+
+        render, alpha, self.info = rasterization(
+            means=params["means"],
+            quats=params["quats"],
+            scales=torch.exp(params["scales"]),
+            opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
+            colors=colors,
+            viewmats=viewmat,
+            Ks=K,
+            width=W,
+            height=H,
+            packed=False,
+            near_plane=0.01,
+            far_plane=1e10,
+            render_mode=render_mode,
+            sh_degree=sh_degree,
+            absgrad=self.strategy.absgrad,
+            rasterize_mode=self.config.rasterize_mode,
+            backend=self.config.rasterizer_backend,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = render[..., 3:4]
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+        if not self.training:
+            background = background.expand(H, W, 3)
+        return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+
+    # ------------------------------------------------------------------ losses
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
+        """Real views: splatfacto's (1-λ)·L1 + λ·D-SSIM. Pseudo-views of the RRO pool (batch has
+        ``confidence_mask`` M): L_refine = Σ_u M(u)·|I_refine − I_rend|₁ / Σ_u M(u) + η·LPIPS(I_refine, I_rend)."""
+        if "confidence_mask" not in batch:
+            return super().get_loss_dict(outputs, batch, metrics_dict)
+        target = self.get_gt_img(batch["image"])[..., :3]
+        pred = outputs["rgb"]
+        mask = self._downscale_if_required(batch["confidence_mask"].to(self.device).float())
+        l1 = (mask * (target - pred).abs()).sum() / (3.0 * mask.sum()).clamp_min(1e-8)
+        loss = {"pseudo_l1": l1 * batch.get("loss_weight", 1.0)}
+        eta = float(batch.get("lpips_weight", 0.0))
+        if eta > 0:
+            to_lpips = lambda im: im.permute(2, 0, 1)[None] * 2.0 - 1.0  # noqa: E731  [H,W,3] in [0,1] -> [1,3,H,W] in [-1,1]
+            loss["pseudo_lpips"] = eta * self.perceptual_loss()(to_lpips(pred), to_lpips(target)).mean()
+        return loss
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
+        if "confidence_mask" in batch:  # pseudo-views have no ground truth: report the Gaussian count only
+            return {"gaussian_count": self.num_points}
+        return super().get_metrics_dict(outputs, batch)

@@ -1,0 +1,154 @@
+"""End to end through the real console scripts, on CPU: ns-train, ns-eval, ns-viewer and ns-export treat
+``dualdiff3d-plain`` like any nerfstudio method, and training on the sample scene really learns it."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from typing import List
+
+import pytest
+import torch
+
+from tests.conftest import shared_path
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+TRAIN_ITERS = 300
+# The sample scene is 160x120: train at full resolution with the torch rasterizer, densify early.
+SAMPLE_FLAGS = [
+    "--pipeline.model.rasterizer-backend", "torch",
+    "--pipeline.model.num-downscales", "0",
+    "--pipeline.model.num-random", "4000",
+    "--pipeline.model.warmup-length", "100",
+    "--pipeline.model.refine-every", "50",
+    "--pipeline.model.sh-degree-interval", "100",
+    "--pipeline.model.stop-split-at", "250",
+    "--optimizers.means.scheduler.max-steps", str(TRAIN_ITERS),
+    "--steps-per-eval-all-images", "100000",
+]
+
+
+def run(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def ns_train(workdir: Path, data: Path, method: str, iters: int, timestamp: str, extra: List[str], split: List[str]) -> Path:
+    cmd = [str(BIN / "ns-train"), method, "--data", str(data), "--output-dir", str(workdir / "outputs"),
+           "--experiment-name", "e2e", "--timestamp", timestamp, "--vis", "tensorboard",
+           "--max-num-iterations", str(iters), "--steps-per-save", str(iters), *extra, "llff-data", *split]
+    run(cmd, timeout=1200, cwd=workdir)
+    config = workdir / "outputs" / "e2e" / method / timestamp / "config.yml"
+    assert config.is_file(), f"ns-train wrote no {config}"
+    return config
+
+
+def ns_eval(workdir: Path, config: Path, name: str) -> dict:
+    out = workdir / f"{name}.json"
+    run([str(BIN / "ns-eval"), "--load-config", str(config), "--output-path", str(out)], timeout=600, cwd=workdir)
+    return json.loads(out.read_text())["results"]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("e2e")
+
+
+@pytest.fixture(scope="module")
+def sample_scene(workdir) -> Path:
+    scene = workdir / "sample"
+    run([str(BIN / "dualdiff3d-sample"), str(scene)], timeout=300, cwd=workdir)
+    assert (scene / "poses_bounds.npy").is_file()
+    return scene
+
+
+@pytest.fixture(scope="module")
+def trained(workdir, sample_scene, lpips_weights_dir) -> Path:
+    return ns_train(workdir, sample_scene, "dualdiff3d-plain", TRAIN_ITERS, "trained", SAMPLE_FLAGS,
+                    ["--split.num-train-views", "6"])
+
+
+def test_ns_train_lists_both_methods(workdir):
+    proc = run([str(BIN / "ns-train"), "--help"], timeout=300, cwd=workdir)
+    assert "dualdiff3d-plain" in proc.stdout and "dualdiff3d " in proc.stdout.replace("\n", " ")
+
+
+def test_train_writes_config_checkpoint_and_split(trained):
+    run_dir = trained.parent
+    checkpoints = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
+    assert checkpoints, "no checkpoint written"
+    split = json.loads((run_dir / "sparse_split.json").read_text())
+    assert len(split["train"]) == 6
+    assert not set(split["train"]) & set(split["test"]) and not set(split["val"]) & set(split["test"])
+
+
+def test_eval_reports_metrics_and_training_learns(workdir, sample_scene, trained):
+    after = ns_eval(workdir, trained, "trained")
+    assert {"psnr", "ssim", "lpips"} <= after.keys()
+    untrained = ns_train(workdir, sample_scene, "dualdiff3d-plain", 1, "untrained", SAMPLE_FLAGS,
+                         ["--split.num-train-views", "6"])
+    before = ns_eval(workdir, untrained, "untrained")
+    print(f"sample scene test PSNR: untrained {before['psnr']:.2f} dB -> trained {after['psnr']:.2f} dB")
+    assert after["psnr"] >= before["psnr"] + 3.0
+    assert after["lpips"] < before["lpips"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_viewer_starts_and_answers_http(workdir, trained):
+    port = _free_port()
+    proc = subprocess.Popen([str(BIN / "ns-viewer"), "--load-config", str(trained), "--viewer.websocket-port", str(port)],
+                            cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
+    try:
+        deadline = time.time() + 180
+        status = None
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as response:
+                    status = response.status
+                    break
+            except OSError:
+                time.sleep(1)
+        assert status == 200, f"ns-viewer did not answer on port {port}: {proc.stdout.read() if proc.poll() is not None else ''}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_export_gaussian_splat_writes_every_gaussian(workdir, trained):
+    out = workdir / "export"
+    run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(trained), "--output-dir", str(out)], timeout=600, cwd=workdir)
+    ply = out / "splat.ply"
+    header = ply.read_bytes().split(b"end_header")[0].decode()
+    count = int(next(line.split()[-1] for line in header.splitlines() if line.startswith("element vertex")))
+    ckpt = sorted((trained.parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
+    means = torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"]["_model.gauss_params.means"]
+    assert count == means.shape[0] > 0
+
+
+def test_short_run_on_real_fern_three_views(workdir, lpips_weights_dir):
+    fern = shared_path("data", "llff", "fern")
+    config = ns_train(workdir, fern, "dualdiff3d-plain", 30, "fern", ["--pipeline.model.rasterizer-backend", "torch"],
+                      ["--split.num-train-views", "3"])
+    split = json.loads((config.parent / "sparse_split.json").read_text())
+    assert split["test"] == [0, 8, 16] and len(split["train"]) == 3
+    results = ns_eval(workdir, config, "fern")
+    assert results["psnr"] > 5.0  # a finite, sane image metric on the 3 real test views
+    shutil.rmtree(config.parent / "nerfstudio_models")
