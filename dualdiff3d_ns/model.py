@@ -48,6 +48,12 @@ class DualDiff3DModelConfig(SplatfactoModelConfig):
     """Number of random initial Gaussians (random_init)."""
     init_opacity: float = 0.1
     """Initial opacity of every Gaussian (activated value)."""
+    drop_rate_max: float = 0.0
+    """DropGaussian (Park et al., CVPR 2025) max drop rate γ: each training render drops this share of Gaussians
+    (opacity -> 0) and scales the rest by 1/(1-r) so the expected opacity is unchanged; 0 = off. Their LLFF value: 0.2.
+    Renders for eval, the viewer and RRO pseudo-views never drop."""
+    drop_rate_ramp: int = 10000
+    """Iterations over which the drop rate grows linearly from 0 to drop_rate_max (DropGaussian: r_t = γ·t/T, T=10k)."""
 
 
 class DualDiff3DModel(SplatfactoModel):
@@ -171,6 +177,22 @@ class DualDiff3DModel(SplatfactoModel):
         return self.gauss_params["means"].device
 
     # ------------------------------------------------------------------ rendering
+    def drop_rate(self) -> float:
+        """DropGaussian rate r_t at the current step (0 outside training)."""
+        if not self.training or self.config.drop_rate_max <= 0:
+            return 0.0
+        ramp = max(self.config.drop_rate_ramp, 1)
+        return self.config.drop_rate_max * min(self.step / ramp, 1.0)
+
+    def activated_opacities(self, logits: torch.Tensor) -> torch.Tensor:
+        """sigmoid(opacity logits) [N], with DropGaussian's random drop + 1/(1-r) compensation while training."""
+        opacities = torch.sigmoid(logits).squeeze(-1)
+        rate = self.drop_rate()
+        if rate > 0:
+            keep = torch.rand(opacities.shape, device=opacities.device) >= rate
+            opacities = opacities * keep / (1.0 - rate)
+        return opacities
+
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
         if not isinstance(camera, Cameras):
             raise TypeError(f"get_outputs expects a Cameras object, got {type(camera).__name__}")
@@ -209,7 +231,7 @@ class DualDiff3DModel(SplatfactoModel):
             means=params["means"],
             quats=params["quats"],
             scales=torch.exp(params["scales"]),
-            opacities=torch.sigmoid(params["opacities"]).squeeze(-1),
+            opacities=self.activated_opacities(params["opacities"]),
             colors=colors,
             viewmats=viewmat,
             Ks=K,
