@@ -1,0 +1,90 @@
+"""Configuration of the reliability-enhanced RRO loop (paper §DualDiff3D and §Implementation Details).
+
+Defaults are the paper's where it gives a value (30k plain + a round every 2k up to 60k, K = 3 refinements,
+λ = 0.2/0.3/0.5, validation every 500 iterations, rollback after 3 non-improving checks). The values the paper
+leaves open (α, β, γ, thresholds, η, the real-view ratio, candidate counts) are documented where they are defined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+from dualdiff3d_ns.rro.cdw import CDWConfig
+from dualdiff3d_ns.rro.psf import PSFConfig
+
+ValidationViews = Literal["auto", "held-out", "train", "leave-one-out"]
+
+
+@dataclass
+class RROConfig:
+    """Render-Refine-Optimize loop: schedule, refiner, pseudo-view pool, loss, validation and rollback."""
+
+    enabled: bool = True
+    """False: no refinement rounds (the model trains on the real views only)."""
+    refine_start: int = 30_000
+    """Plain 3DGS iterations before the first refinement round (paper: 30k)."""
+    refine_every: int = 2_000
+    """Iterations between refinement rounds (paper: 2k)."""
+    refine_stop: Optional[int] = None
+    """No round starts at or after this iteration; None = the trainer's last iteration (paper: 60k = max_num_iterations)."""
+    num_refine_samples: int = 3
+    """K: refinements per novel view; their mean is I_refine and their variance gives C_var (paper: 3)."""
+    refine_batch_size: int = 4
+    """Novel views refined in one refiner call (each with its K samples); lower it if the refiner runs out of memory."""
+    refiner_weights: Optional[Path] = None
+    """Refiner checkpoint folder given to dualdiff3d_ns.refiner.load_refiner (None: its default). Referenced, never
+    copied into scene checkpoints."""
+    refiner_mode: Literal["dualdiff", "difix"] = "dualdiff"
+    """Refiner: the two-branch DualDiff, or Difix-mode (the ablation with Difix's single-branch reference use)."""
+    psf: PSFConfig = field(default_factory=PSFConfig)
+    """Progressive Sampling and Filtering: where candidate novel cameras come from."""
+    cdw: CDWConfig = field(default_factory=CDWConfig)
+    """Confidence-Driven Weighting: the confidence_mask M and the pixel / image filters."""
+    real_view_ratio: float = 0.6
+    """Share of training iterations on real views while the pool is in use. nerfstudio trains one image per
+    iteration, so real and pseudo-views are interleaved deterministically: any n consecutive iterations hold
+    floor or ceil of n·ratio real views. Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
+    pseudo_view_loss_weight: float = 1.0
+    """Weight of L_refine of a pseudo-view relative to the real-view loss (not in the paper: equal weight)."""
+    lpips_weight: float = 0.1
+    """η of L_refine = Σ M·|I_refine − I_rend|₁ / Σ M + η·LPIPS. Not given by the paper; 0.1 keeps η·LPIPS (typ.
+    0.2-0.5 on sparse-view renders) of the order of the masked L1 (typ. 0.03-0.1)."""
+    validate_every: int = 500
+    """Iterations between validations after a round starts (paper: 500)."""
+    validation_views: ValidationViews = "auto"
+    """Which views the rollback validates on (state it in results tables). held-out: real views that are neither
+    train nor test (the dataparser's "val" split, checked disjoint from both); train: the training views; leave-one-out:
+    one training view (leave_one_out_index) is withheld from training and validates; auto: held-out when the scene
+    has such views, else train. The test split is never used."""
+    leave_one_out_index: int = 0
+    """validation_views=leave-one-out: index (in the training split) of the withheld view."""
+    rollback_patience: int = 3
+    """Consecutive validations that fail to beat the round's best PSNR before rolling back (paper: 3)."""
+    rollback_min_delta: float = 0.0
+    """A validation improves when its PSNR beats the round's best by more than this (dB)."""
+    rollback_storage: Literal["cpu", "device"] = "cpu"
+    """Where the rollback_state copies live: cpu keeps GPU memory free for the refiner; device is faster."""
+    checkpoint_rollback_state: bool = True
+    """Write the current rollback_state into checkpoints, so a run resumed mid-round can still roll back."""
+    seed: int = 0
+    """Seed of PSF sampling, the refiner's noise and the pseudo-view order (each a function of seed and step)."""
+    num_logged_views: int = 2
+    """Candidates per round whose images (I_low, I_refine, reference, M, C_var, C_diff, C_proj) go to tensorboard."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.real_view_ratio <= 1.0:
+            raise ValueError(f"rro.real_view_ratio must be in (0, 1], got {self.real_view_ratio}")
+        if self.num_refine_samples < 1:
+            raise ValueError(f"rro.num_refine_samples must be >= 1, got {self.num_refine_samples}")
+        if self.refine_batch_size < 1:
+            raise ValueError(f"rro.refine_batch_size must be >= 1, got {self.refine_batch_size}")
+        if self.lpips_weight < 0 or self.pseudo_view_loss_weight < 0:
+            raise ValueError("rro.lpips_weight and rro.pseudo_view_loss_weight must be >= 0")
+        if self.validation_views not in ("auto", "held-out", "train", "leave-one-out"):
+            raise ValueError(
+                f"rro.validation_views must be auto, held-out, train or leave-one-out, got {self.validation_views!r}"
+            )
+        if self.refiner_mode not in ("dualdiff", "difix"):
+            raise ValueError(f"rro.refiner_mode must be 'dualdiff' or 'difix', got {self.refiner_mode!r}")
