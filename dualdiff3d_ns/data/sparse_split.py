@@ -1,0 +1,243 @@
+"""Sparse-view protocol shared by every dataparser: which images are train / val / test, and the world frame.
+
+The split follows the LLFF convention used by FSGS and DNGaussian: test = every `test_every`-th image
+(0, 8, 16, ...), train = `num_train_views` images spaced uniformly over the remaining ones. The world frame
+(orientation, centre, scale) is fitted to the training cameras only, so no test pose shapes what training sees.
+The chosen views are recorded in the outputs' metadata and written as `sparse_split.json` into the run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from PIL import Image
+from torch import Tensor
+
+from nerfstudio.cameras import camera_utils
+from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
+from nerfstudio.utils.rich_utils import CONSOLE
+
+SPLITS = ("train", "val", "test")
+SPLIT_FILE_NAME = "sparse_split.json"
+
+
+class DataError(ValueError):
+    """A dataset on disk (or a split asked of it) is unusable; the message names the file or field."""
+
+
+@dataclass
+class SparseSplitConfig:
+    """Which images of a scene are training, validation and test views (LLFF / FSGS sparse-view protocol)."""
+
+    num_train_views: int = 3
+    """Number of training views (the paper's 3-9 input photos), spaced uniformly over the non-test images."""
+    test_every: int = 8
+    """Test views are images 0, test_every, 2*test_every, ... (the LLFF convention: every 8th image)."""
+    num_val_views: int = 2
+    """Number of views nerfstudio evaluates during training (split "val"), spaced uniformly over their pool."""
+    validation: Literal["held-out", "train"] = "held-out"
+    """Pool of the validation views. held-out: images that are neither test nor train (falls back to the training
+    views, with a warning, when the scene has none left); train: the training views themselves."""
+
+
+def _spaced(pool: Sequence[int], n: int) -> List[int]:
+    """`n` entries of `pool` spaced uniformly, ends included (FSGS: round(np.linspace(0, len(pool) - 1, n)))."""
+    positions = np.round(np.linspace(0, len(pool) - 1, n)).astype(int)
+    return [int(pool[p]) for p in positions]
+
+
+def sparse_split_indices(num_images: int, config: SparseSplitConfig) -> Dict[str, List[int]]:
+    """Sorted image indices of each split, for a scene of `num_images` images in file order.
+
+    Test, train and val are disjoint, except when val falls back to the training views (`validation="train"`, or
+    "held-out" on a scene with no image left); `val_is_held_out` tells which happened.
+    """
+    if num_images < 1:
+        raise DataError(f"sparse split: the scene has no images (num_images={num_images})")
+    if config.test_every < 1:
+        raise DataError(f"split.test_every must be >= 1, got {config.test_every}")
+    if config.num_val_views < 1:
+        raise DataError(f"split.num_val_views must be >= 1, got {config.num_val_views}")
+    if config.validation not in ("held-out", "train"):
+        raise DataError(f"split.validation must be 'held-out' or 'train', got {config.validation!r}")
+
+    test = list(range(0, num_images, config.test_every))
+    pool = [i for i in range(num_images) if i % config.test_every != 0]
+    if not 1 <= config.num_train_views <= len(pool):
+        raise DataError(
+            f"split.num_train_views={config.num_train_views}: must be between 1 and the {len(pool)} non-test images "
+            f"available ({num_images} images, test = every {config.test_every}th)"
+        )
+    train = _spaced(pool, config.num_train_views)
+    held_out = [i for i in pool if i not in set(train)]
+    val_pool = held_out if (config.validation == "held-out" and held_out) else train
+    val = _spaced(val_pool, min(config.num_val_views, len(val_pool)))
+    return {"train": sorted(train), "val": sorted(val), "test": test}
+
+
+def val_is_held_out(indices: Dict[str, List[int]]) -> bool:
+    """Whether the validation views of a split are held-out views (not training views)."""
+    return not set(indices["val"]) & set(indices["train"])
+
+
+def sparse_split_record(
+    indices: Dict[str, List[int]],
+    image_filenames: Sequence[Path],
+    data_dir: Path,
+    config: SparseSplitConfig,
+    dataparser: str,
+) -> Dict[str, Any]:
+    """JSON-ready description of a split: what `sparse_split.json` holds and `metadata["sparse_split"]` carries.
+
+    Keys: "train", "val", "test" (sorted image indices, file order), "image_filenames" (per split, relative to the
+    data directory), "val_source" ("held-out", "train" or the fallback), "num_images", "config", "dataparser",
+    "data".
+    """
+
+    def name(path: Path) -> str:
+        try:
+            return Path(path).resolve().relative_to(Path(data_dir).resolve()).as_posix()
+        except ValueError:  # e.g. a downscaled copy in the cache: its file name is what identifies the view
+            return Path(path).name
+
+    if config.validation == "train":
+        val_source = "train"
+    elif val_is_held_out(indices):
+        val_source = "held-out"
+    else:
+        val_source = "train (fallback: no held-out image left)"
+    return {
+        **{s: list(indices[s]) for s in SPLITS},
+        "image_filenames": {s: [name(image_filenames[i]) for i in indices[s]] for s in SPLITS},
+        "val_source": val_source,
+        "num_images": len(image_filenames),
+        "config": dataclasses.asdict(config),
+        "dataparser": dataparser,
+        "data": str(data_dir),
+    }
+
+
+def log_split(record: Dict[str, Any]) -> None:
+    """One line per split on nerfstudio's console, plus a clear warning if val fell back to training views."""
+    for s in SPLITS:
+        CONSOLE.log(f"[{record['dataparser']}] {s}: images {record[s]}")
+    if record["val_source"].startswith("train (fallback"):
+        CONSOLE.log(
+            f"[bold yellow]Warning: [{record['dataparser']}] no image is left that is neither test nor train: "
+            "the validation views are TRAINING views (split.validation='held-out' fell back to 'train')"
+        )
+
+
+@dataclass
+class SparseDataparserOutputs(DataparserOutputs):
+    """nerfstudio's dataparser outputs for one split, plus the record of the sparse-view split they come from."""
+
+    sparse_split: Dict[str, Any] = field(default_factory=dict)
+    """The split record (see `sparse_split_record`); also in `metadata["sparse_split"]`."""
+
+    def save_dataparser_transform(self, path: Path):
+        """Write nerfstudio's dataparser_transforms.json and, next to it, sparse_split.json (Trainer passes the run
+        directory's dataparser_transforms.json here)."""
+        super().save_dataparser_transform(path)
+        with open(Path(path).parent / SPLIT_FILE_NAME, "w", encoding="UTF-8") as file:
+            json.dump(self.sparse_split, file, indent=4)
+
+
+def select_views(
+    outputs: DataparserOutputs, indices: Sequence[int], record: Dict[str, Any], **metadata: Any
+) -> SparseDataparserOutputs:
+    """The views `indices` of `outputs` (which hold every image of the scene), with the split record attached.
+
+    Per-image metadata nerfstudio knows of (depth_filenames) is subselected too; `metadata` entries are added.
+    """
+    idx = torch.tensor(list(indices), dtype=torch.long)
+    meta = dict(outputs.metadata)
+    if meta.get("depth_filenames") is not None:
+        meta["depth_filenames"] = [meta["depth_filenames"][i] for i in indices]
+    meta.update(metadata)
+    meta["sparse_split"] = record
+    return SparseDataparserOutputs(
+        image_filenames=[outputs.image_filenames[i] for i in indices],
+        cameras=outputs.cameras[idx],
+        alpha_color=outputs.alpha_color,
+        scene_box=outputs.scene_box,
+        mask_filenames=[outputs.mask_filenames[i] for i in indices] if outputs.mask_filenames else None,
+        metadata=meta,
+        dataparser_transform=outputs.dataparser_transform,
+        dataparser_scale=outputs.dataparser_scale,
+        sparse_split=record,
+    )
+
+
+def fit_world_to_views(
+    camera_to_worlds: Tensor,
+    fit_indices: Sequence[int],
+    orientation_method: Literal["pca", "up", "vertical", "none"] = "up",
+    center_method: Literal["poses", "focus", "none"] = "poses",
+    auto_scale_poses: bool = True,
+    scale_factor: float = 1.0,
+) -> Tuple[Tensor, Tensor, float]:
+    """nerfstudio's scene normalisation (orient, centre, scale the cameras into [-1, 1]), fitted to the cameras
+    `fit_indices` (the training views) and applied to all of `camera_to_worlds` [N, 3, 4] (OpenGL axes).
+
+    Returns (normalised camera_to_worlds [N, 3, 4], transform [3, 4], scale): x_new = scale * (transform @ x).
+    """
+    c2w = camera_to_worlds[:, :3, :4].float()
+    c2w = torch.cat([c2w, torch.tensor([[[0.0, 0.0, 0.0, 1.0]]]).expand(len(c2w), 1, 4)], dim=1)
+    fit = torch.tensor(list(fit_indices), dtype=torch.long)
+    _, transform = camera_utils.auto_orient_and_center_poses(
+        c2w[fit], method=orientation_method, center_method=center_method
+    )
+    poses = transform @ c2w
+    scale = float(scale_factor)
+    if auto_scale_poses:
+        extent = float(torch.max(torch.abs(poses[fit, :3, 3])))
+        if extent > 1e-8:
+            scale /= extent
+        else:  # a single training view sits at the origin after centring: nothing to fit the scale to
+            CONSOLE.log("[yellow]auto_scale_poses: the training cameras coincide, poses are not rescaled")
+    poses[:, :3, 3] *= scale
+    return poses, transform, scale
+
+
+def compose_world_fit(
+    transform_before: Tensor, scale_before: float, transform: Tensor, scale: float
+) -> Tuple[Tensor, float]:
+    """(transform, scale) of applying x1 = scale_before * (transform_before @ x) then x2 = scale * (transform @ x1),
+    in nerfstudio's dataparser_transform / dataparser_scale convention."""
+    r1, t1 = transform_before[:, :3].float(), transform_before[:, 3:].float()
+    r2, t2 = transform[:, :3].float(), transform[:, 3:].float()
+    combined = torch.cat([r2 @ r1, r2 @ t1 + t2 / scale_before], dim=1)
+    return combined, scale_before * scale
+
+
+def camera_extent(camera_to_worlds: Tensor) -> float:
+    """gsplat's `scene_scale`: 1.1 x the largest distance of a camera centre from their mean (1.0 if one camera)."""
+    centres = camera_to_worlds[:, :3, 3]
+    radius = float(torch.linalg.norm(centres - centres.mean(dim=0), dim=-1).max())
+    return 1.1 * radius if radius > 1e-8 else 1.0
+
+
+def check_images_readable(paths: Sequence[Path], root: Optional[Path] = None) -> List[Tuple[int, int]]:
+    """Open every image header and verify its file (PIL verify: no full decode); return their (width, height).
+
+    Raises DataError naming the first missing or unreadable file (relative to `root` when given).
+    """
+    sizes = []
+    for path in paths:
+        shown = path.relative_to(root) if root is not None and path.is_relative_to(root) else path
+        if not path.is_file():
+            raise DataError(f"{shown}: image file not found")
+        try:
+            with Image.open(path) as image:
+                sizes.append(image.size)
+                image.verify()
+        except Exception as err:  # PIL raises many types (UnidentifiedImageError, SyntaxError, OSError, ...)
+            raise DataError(f"{shown}: unreadable image ({type(err).__name__}: {err})") from None
+    return sizes
