@@ -1,0 +1,178 @@
+"""Refiner weights (paper: both branches initialised from Difix): Difix layouts, our checkpoints, clear errors."""
+
+import json
+import warnings
+
+import pytest
+import torch
+from diffusers import AutoencoderKL, UNet2DConditionModel
+from peft import LoraConfig
+from safetensors.torch import load_file, save_file
+
+from dualdiff3d_ns.refiner import (
+    DualDiffConfig,
+    DualDiffRefiner,
+    RefinerWeightsError,
+    RefinerWeightsNotFoundError,
+    load_refiner,
+    save_refiner,
+)
+from dualdiff3d_ns.refiner.config import SD_TURBO_UNET_CONFIG, SD_TURBO_VAE_CONFIG
+from dualdiff3d_ns.refiner.testing import tiny_refiner, write_tiny_difix_folder, write_tiny_difix_pkl
+from dualdiff3d_ns.refiner.vae import DIFIX_LORA_SUFFIXES, init_kwargs
+
+# difix_facts.md §1: Difix's skip convs in the SD VAE.
+DIFIX_SKIP_SHAPES = {1: (512, 512, 1, 1), 2: (512, 256, 1, 1), 3: (512, 128, 1, 1), 4: (256, 128, 1, 1)}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_cpu_thread():
+    # Tiny models on 2 shared cores: a second intra-op thread only adds spin-waiting (100x slower under load).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+@pytest.fixture(scope="module")
+def original():
+    return tiny_refiner(seed=3)
+
+
+@pytest.fixture(scope="module")
+def difix_folder(tmp_path_factory, original):
+    path, _ = write_tiny_difix_folder(tmp_path_factory.mktemp("difix") / "difix", original)
+    return path
+
+
+@pytest.fixture(scope="module")
+def views():
+    torch.manual_seed(0)
+    return torch.rand(1, 3, 16, 24), torch.rand(1, 3, 16, 24)
+
+
+def _refined(refiner, views, mode="dualdiff"):
+    return refiner.refine(*views, num_samples=2, generator=_gen(5), mode=mode)
+
+
+def test_full_size_layout_has_exactly_the_keys_diffusers_and_difix_produce():
+    """Built on the meta device: SD-Turbo UNet keys, and the Difix VAE recipe (stock AutoencoderKL + skip convs
+    attached to its decoder + `add_adapter(LoraConfig(r=4, gaussian, Difix targets), "vae_skip")`)."""
+    with torch.device("meta"):
+        ours = DualDiffRefiner(DualDiffConfig(merge_lora=False))
+        unet = UNet2DConditionModel(**init_kwargs(UNet2DConditionModel, SD_TURBO_UNET_CONFIG))
+        difix_vae = AutoencoderKL(**init_kwargs(AutoencoderKL, SD_TURBO_VAE_CONFIG))
+        for i, shape in DIFIX_SKIP_SHAPES.items():
+            setattr(difix_vae.decoder, f"skip_conv_{i}", torch.nn.Conv2d(shape[1], shape[0], 1, bias=False))
+    targets = [n for n, _ in difix_vae.named_modules()
+               if "decoder" in n and any(n.endswith(s) for s in DIFIX_LORA_SUFFIXES)]
+    assert len(targets) == 43  # difix_facts.md: 43 modules, skip convs included
+    difix_vae.add_adapter(LoraConfig(r=4, init_lora_weights="gaussian", target_modules=targets), adapter_name="vae_skip")
+
+    def shapes(module):
+        return {k: tuple(v.shape) for k, v in module.state_dict().items()}
+
+    assert shapes(ours.structure_unet) == shapes(unet)
+    assert shapes(ours.appearance_unet) == shapes(unet)
+    assert shapes(ours.vae) == shapes(difix_vae)
+    assert ours.vae.lora_targets == targets
+    assert ours.vae.decoder.conv_in.scaling == {"vae_skip": 2.0}  # alpha 8 / r 4, as peft's default in Difix
+    for i, shape in DIFIX_SKIP_SHAPES.items():
+        assert shapes(ours.vae)[f"decoder.skip_conv_{i}.base_layer.weight"] == shape
+    assert tuple(ours.prompt_embeds.shape) == (1, 77, 1024)
+
+
+def test_our_checkpoint_round_trip_is_bit_exact(tmp_path, original, views):
+    save_refiner(original, tmp_path / "ckpt")
+    saved = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert saved["format"] == "dualdiff3d-refiner" and saved["config"]["unet_config"]["block_out_channels"] == [32, 64]
+    loaded = load_refiner(tmp_path / "ckpt", device="cpu", merge_lora=False)
+    a, b = original.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in a)
+    assert torch.equal(_refined(original, views), _refined(loaded, views))
+
+
+def test_difix_folder_loads_both_branches_from_the_difix_unet(difix_folder, original, views):
+    loaded = load_refiner(difix_folder, device="cpu")  # LoRA unmerged on disk, merged after loading
+    assert loaded.vae.lora_merged
+    structure = loaded.structure_unet.state_dict()
+    for k, v in loaded.appearance_unet.state_dict().items():
+        assert torch.equal(v, structure[k])
+        assert v.data_ptr() != structure[k].data_ptr()  # two branches, separately trainable
+    assert torch.equal(loaded.prompt_embeds, original.prompt_embeds)  # the tiny CLIP's "remove degradation"
+    for mode in ("dualdiff", "difix"):
+        torch.testing.assert_close(_refined(loaded, views, mode), _refined(original, views, mode), atol=2e-5, rtol=0)
+
+
+def test_difix_vae_with_merged_lora_or_another_adapter_name_loads_the_same(tmp_path, original, difix_folder, views):
+    merged, _ = write_tiny_difix_folder(tmp_path / "merged", original, merged_lora=True)
+    assert not any(".lora_" in k or "base_layer" in k
+                   for k in load_file(merged / "vae" / "diffusion_pytorch_model.safetensors"))
+    renamed = tmp_path / "renamed"
+    import shutil
+
+    shutil.copytree(difix_folder, renamed)
+    vae_file = renamed / "vae" / "diffusion_pytorch_model.safetensors"
+    state = load_file(vae_file)
+    save_file({k.replace(".vae_skip.", ".default."): v for k, v in state.items()}, vae_file)
+    expected = _refined(original, views)
+    for folder in (merged, renamed):
+        torch.testing.assert_close(_refined(load_refiner(folder, device="cpu"), views), expected, atol=2e-5, rtol=0)
+
+
+def test_difix_training_pkl_loads_with_a_base_model(tmp_path, original, views):
+    pkl, base, _ = write_tiny_difix_pkl(tmp_path / "model_1001.pkl", tmp_path / "sd-turbo", original)
+    loaded = load_refiner(pkl, base_model=base, device="cpu")
+    torch.testing.assert_close(_refined(loaded, views), _refined(original, views), atol=2e-5, rtol=0)
+    with pytest.raises(RefinerWeightsError, match="base_model"):
+        load_refiner(pkl, device="cpu")
+
+
+def test_difix_ref_folder_turns_on_reference_mixing_for_difix_mode(tmp_path, difix_folder):
+    import shutil
+
+    ref_folder = tmp_path / "difix_ref"
+    shutil.copytree(difix_folder, ref_folder)
+    (ref_folder / "unet" / "unet_2d_condition.py").write_text("# Difix's mv_unet: never imported\n")
+    assert load_refiner(ref_folder, device="cpu", mode="difix").config.difix_reference
+    assert not load_refiner(difix_folder, device="cpu", mode="difix").config.difix_reference
+
+
+def test_wrong_paths_and_layouts_raise_one_clear_error(tmp_path, difix_folder):
+    with pytest.raises(RefinerWeightsNotFoundError, match="not found: .*nowhere"):
+        load_refiner(tmp_path / "nowhere", device="cpu")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("x")
+    with pytest.raises(RefinerWeightsError, match="expected our checkpoint .* or a Difix diffusers folder"):
+        load_refiner(tmp_path / "junk", device="cpu")
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(difix_folder, broken)
+    (broken / "vae" / "diffusion_pytorch_model.safetensors").unlink()
+    with pytest.raises(RefinerWeightsNotFoundError, match=r"vae: no VAE weights \(expected one of diffusion_pytorch"):
+        load_refiner(broken, device="cpu")
+    extra = tmp_path / "extra"
+    shutil.copytree(difix_folder, extra)
+    vae_file = extra / "vae" / "diffusion_pytorch_model.safetensors"
+    save_file({**load_file(vae_file), "decoder.skip_conv_9.weight": torch.zeros(1)}, vae_file)
+    with pytest.raises(RefinerWeightsError, match=r"1 unexpected key\(s\) \[decoder.skip_conv_9.weight\]"):
+        load_refiner(extra, device="cpu")
+
+
+def test_offline_hub_id_fails_with_download_instructions():
+    with pytest.raises(RefinerWeightsNotFoundError, match="hf download nvidia/difix_ref --local-dir"):
+        load_refiner("nvidia/difix_ref", device="cpu", local_files_only=True)
+
+
+def test_no_path_builds_a_tiny_random_refiner_with_a_warning():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        refiner = load_refiner(None, device="cpu")
+    assert any("TINY RANDOM-WEIGHT" in str(w.message) for w in caught)
+    assert list(refiner.structure_unet.config.block_out_channels) == [32, 64]
