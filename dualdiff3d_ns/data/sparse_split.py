@@ -206,6 +206,11 @@ def fit_world_to_views(
     return poses, transform, scale
 
 
+def apply_world_fit(points: Tensor, transform: Tensor, scale: float) -> Tensor:
+    """Points [M, 3] moved like the cameras by a world fit: scale * (transform @ x)."""
+    return scale * (points.float() @ transform[:, :3].T.float() + transform[:, 3].float())
+
+
 def compose_world_fit(
     transform_before: Tensor, scale_before: float, transform: Tensor, scale: float
 ) -> Tuple[Tensor, float]:
