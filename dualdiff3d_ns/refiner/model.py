@@ -213,8 +213,7 @@ class DualDiffRefiner(nn.Module):
         if strength == 0:
             return latents
         noise = randn_tensor(latents.shape, generator=generator, device=latents.device, dtype=latents.dtype)
-        t = torch.tensor([self.config.timestep], device=latents.device)
-        noisy = self.scheduler.add_noise(latents, noise, t)
+        noisy = self.scheduler.add_noise(latents, noise, self._timestep(latents.device))
         return latents + strength * (noisy - latents)
 
     def _unet_forward(self, unet: nn.Module, latents: torch.Tensor, timestep: torch.Tensor) -> torch.Tensor:
@@ -245,7 +244,8 @@ class DualDiffRefiner(nn.Module):
         a sample and serve all K samples (and every view sharing the reference).
         """
         if self.appearance_unet is None:
-            raise RuntimeError("this refiner was built in Difix-mode: it has no appearance branch")
+            raise RefinerInputError("this refiner was built in Difix-mode (no appearance branch): "
+                                    "load it with mode='dualdiff' for DualDiff refinement")
         _check_images("refs", refs)
         with torch.no_grad(), self._autocast():
             x = self._to_model_input(refs, self._process_hw(refs))
