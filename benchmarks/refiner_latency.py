@@ -210,7 +210,8 @@ class Workload:
 def measure(bench: Bench, wl: Workload, section: str, variant: str, mode: str, k: int, views: int = 1,
             cached: bool = True, est_s: float = 4.0) -> dict:
     h, w = wl.size
-    label = f"{mode} K={k}" + (f" x{views} views" if views > 1 else "") + ("" if cached or mode == "difix" else " +app pass")
+    label = f"{mode} K={k}" + (f" x{views} views" if views > 1 else "")
+    label += "" if cached or mode == "difix" else " +app pass"
     base = {"section": section, "variant": variant, "label": label, "mode": mode, "K": k, "views": views,
             "appearance_cached": cached if mode == "dualdiff" else None, "size_wxh": f"{w}x{h}"}
     if not bench.fits(est_s * views):
@@ -341,7 +342,8 @@ def summarize_targets(bench: Bench, variant: str) -> None:
         bench.notes.append(
             f"targets ({variant}, {bench.meta['size']}): DualDiff K=3 {dual['ms_per_view']:.1f} ms/view (target "
             f"<= {TARGETS['dualdiff_k3_ms_per_view_512']:.0f}), DualDiff/Difix K=3 = {ratio:.2f} (target <= "
-            f"{TARGETS['dualdiff_over_difix_k3']}), peak {dual['peak_gib'] or 0:.2f} GiB (target <= {TARGETS['peak_gib']:.0f})")
+            f"{TARGETS['dualdiff_over_difix_k3']}), peak {dual['peak_gib'] or 0:.2f} GiB "
+            f"(target <= {TARGETS['peak_gib']:.0f})")
 
 
 # ------------------------------------------------------------------------------------------------ main

@@ -71,7 +71,8 @@ def test_full_size_layout_has_exactly_the_keys_diffusers_and_difix_produce():
     targets = [n for n, _ in difix_vae.named_modules()
                if "decoder" in n and any(n.endswith(s) for s in DIFIX_LORA_SUFFIXES)]
     assert len(targets) == 43  # difix_facts.md: 43 modules, skip convs included
-    difix_vae.add_adapter(LoraConfig(r=4, init_lora_weights="gaussian", target_modules=targets), adapter_name="vae_skip")
+    difix_vae.add_adapter(LoraConfig(r=4, init_lora_weights="gaussian", target_modules=targets),
+                          adapter_name="vae_skip")
 
     def shapes(module):
         return {k: tuple(v.shape) for k, v in module.state_dict().items()}

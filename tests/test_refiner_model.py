@@ -50,6 +50,22 @@ def test_refine_is_deterministic_under_a_seed_and_its_k_samples_differ(refiner, 
     assert (a.var(dim=1) > 0).float().mean() > 0.5  # CDW's per-pixel variance over the K samples is informative
 
 
+def test_k_samples_of_a_view_run_as_one_batch(refiner, views):
+    rendered, refs = views
+    batches: dict[str, list[int]] = {"encoder": [], "structure_unet": [], "appearance_unet": [], "decoder": []}
+    hooks = [getattr(refiner, name).register_forward_pre_hook(
+        lambda m, args, name=name: batches[name].append(args[0].shape[0]))
+        for name in ("structure_unet", "appearance_unet")]
+    hooks += [getattr(refiner.vae, name).register_forward_pre_hook(
+        lambda m, args, name=name: batches[name].append(args[0].shape[0])) for name in ("encoder", "decoder")]
+    refiner.refine(rendered, refs, num_samples=3, generator=_gen())
+    for h in hooks:
+        h.remove()
+    # refs and views encoded once each; one appearance pass per reference; one structure pass and one decode
+    # for all B x K samples.
+    assert batches == {"encoder": [2, 2], "appearance_unet": [2], "structure_unet": [6], "decoder": [6]}
+
+
 def test_reference_changes_dualdiff_output_but_not_difix_without_reference(refiner, views):
     rendered, refs = views
     other = torch.rand_like(refs)

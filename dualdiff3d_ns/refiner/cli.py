@@ -21,7 +21,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--input", required=True, type=Path, help="rendered novel view (PNG/JPEG)")
     p.add_argument("--ref", type=Path, default=None, help="closest real view (needed in dualdiff mode)")
     p.add_argument("--out", required=True, type=Path, help="output image path")
-    p.add_argument("--weights", default=None, help="our checkpoint, a Difix folder/.pkl or hub id (default: package weights)")
+    p.add_argument("--weights", default=None,
+                   help="our checkpoint, a Difix folder/.pkl or hub id (default: the package weights)")
     p.add_argument("--base-model", default=None, help="sd-turbo folder for a Difix .pkl (VAE base + text encoder)")
     p.add_argument("--mode", choices=MODES, default=None, help="dualdiff (default of the weights) or difix")
     p.add_argument("--num-samples", type=int, default=1, help="K refinements (one batch)")

@@ -174,7 +174,8 @@ class DualDiffConfig:
         if self.num_samples < 1:
             raise RefinerConfigError(f"DualDiffConfig.num_samples must be >= 1, got {self.num_samples}")
         if self.dtype != "auto" and self.dtype not in DTYPES:
-            raise RefinerConfigError(f"DualDiffConfig.dtype must be 'auto' or one of {tuple(DTYPES)}, got {self.dtype!r}")
+            raise RefinerConfigError(
+                f"DualDiffConfig.dtype must be 'auto' or one of {tuple(DTYPES)}, got {self.dtype!r}")
         if self.pad_multiple < 1:
             raise RefinerConfigError(f"DualDiffConfig.pad_multiple must be >= 1, got {self.pad_multiple}")
         if self.process_size is not None:

@@ -51,6 +51,8 @@ WEIGHT_NAMES = (
     "diffusion_pytorch_model.bin",
     "pytorch_model.bin",
 )
+# Keys Difix adds to the AutoencoderKL config (vae/config.json); lora_alpha is read if a variant stores it.
+DIFIX_VAE_EXTRAS = ("lora_rank", "lora_alpha", "gamma", "ignore_skip")
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _LORA_KEY = re.compile(r"^(?P<module>.+)\.lora_(?P<ab>[AB])(?:\.(?P<adapter>[^.]+))?\.weight$")
 
@@ -345,7 +347,8 @@ def _difix_config(
 ) -> DualDiffConfig:
     data: dict[str, Any] = {
         "unet_config": {k: v for k, v in unet_cfg.items() if not k.startswith("_")},
-        "vae_config": {k: v for k, v in vae_cfg.items() if not k.startswith("_") and k not in ("lora_rank", "gamma", "ignore_skip")},
+        "vae_config": {k: v for k, v in vae_cfg.items()
+                       if not k.startswith("_") and k not in DIFIX_VAE_EXTRAS},
         "lora_rank": lora_rank,
         **extra,
     }
@@ -381,10 +384,13 @@ def _load_difix_folder(path: Path, device, overrides: dict, base_model: Path | N
     rank = _lora_rank_in(vae_state)
     declared = vae_cfg.get("lora_rank")
     if rank is not None and declared is not None and int(declared) != rank:
-        warnings.warn(f"{path / 'vae' / 'config.json'}: lora_rank {declared} but tensors have rank {rank}; using {rank}")
+        warnings.warn(f"{path / 'vae' / 'config.json'}: lora_rank {declared} but the tensors have rank {rank}; "
+                      f"using {rank}")
     rank = rank if rank is not None else int(declared if declared is not None else 4)
     extra = {"gamma": float(vae_cfg.get("gamma", 1.0)), "ignore_skip": bool(vae_cfg.get("ignore_skip", False)),
              "difix_reference": _difix_reference_weights(path)}
+    if "lora_alpha" in vae_cfg:  # not in the published config (peft's default 8 applies), honoured if present
+        extra["lora_alpha"] = float(vae_cfg["lora_alpha"])
     config = _difix_config(unet_cfg, vae_cfg, sched_cfg, rank, extra, overrides)
     folders = [path] + ([base_model] if base_model is not None else [])
     prompt_embeds = encode_prompt(folders, config.prompt)
@@ -542,7 +548,8 @@ def export_difix_folder(refiner: DualDiffRefiner, path: str | os.PathLike, merge
     cfg = refiner.config
     unet_state = {k: v.detach().cpu().contiguous() for k, v in refiner.structure_unet.state_dict().items()}
     save_file(unet_state, str(path / "unet" / "diffusion_pytorch_model.safetensors"), metadata={"format": "pt"})
-    (path / "unet" / "config.json").write_text(json.dumps({"_class_name": "UNet2DConditionModel", **cfg.unet_layout}, indent=2))
+    unet_json = {"_class_name": "UNet2DConditionModel", **cfg.unet_layout}
+    (path / "unet" / "config.json").write_text(json.dumps(unet_json, indent=2))
     vae = copy.deepcopy(refiner.vae).cpu()
     if merged_lora:
         vae.merge_lora()
@@ -557,10 +564,13 @@ def export_difix_folder(refiner: DualDiffRefiner, path: str | os.PathLike, merge
     save_file(vae_state, str(path / "vae" / "diffusion_pytorch_model.safetensors"), metadata={"format": "pt"})
     vae_json = {"_class_name": "AutoencoderKL", **cfg.vae_layout, "lora_rank": cfg.lora_rank, "gamma": cfg.gamma,
                 "ignore_skip": cfg.ignore_skip}
+    if cfg.lora_alpha != 8.0:  # Difix's files rely on peft's default alpha of 8
+        vae_json["lora_alpha"] = cfg.lora_alpha
     (path / "vae" / "config.json").write_text(json.dumps(vae_json, indent=2))
     (path / "scheduler" / "scheduler_config.json").write_text(
         json.dumps({"_class_name": "DDPMScheduler", **cfg.scheduler_layout}, indent=2))
-    unet_entry = ["unet_2d_condition", "UNet2DConditionModel"] if cfg.difix_reference else ["diffusers", "UNet2DConditionModel"]
+    # difix_ref ships its UNet as custom code (mv_unet); the entry marks joint-reference weights.
+    unet_entry = ["unet_2d_condition" if cfg.difix_reference else "diffusers", "UNet2DConditionModel"]
     index = {"_class_name": "DifixPipeline", "scheduler": ["diffusers", "DDPMScheduler"],
              "text_encoder": ["transformers", "CLIPTextModel"], "tokenizer": ["transformers", "CLIPTokenizer"],
              "unet": unet_entry, "vae": ["autoencoder_kl", "AutoencoderKL"]}

@@ -84,12 +84,13 @@ def write_tiny_difix_pkl(
     base_dir = Path(base_dir)
     folder, refiner = write_tiny_difix_folder(base_dir, refiner, merged_lora=False)
     vae_state = refiner.vae.state_dict()
-    stock = {k.replace(".base_layer.", "."): v for k, v in vae_state.items() if "lora_" not in k and "skip_conv" not in k}
+    stock = {k.replace(".base_layer.", "."): v.contiguous()
+             for k, v in vae_state.items() if "lora_" not in k and "skip_conv" not in k}
     from safetensors.torch import save_file
 
-    save_file({k: v.contiguous() for k, v in stock.items()}, str(folder / "vae" / "diffusion_pytorch_model.safetensors"))
+    save_file(stock, str(folder / "vae" / "diffusion_pytorch_model.safetensors"))
     cfg = json.loads((folder / "vae" / "config.json").read_text())
-    for extra in ("lora_rank", "gamma", "ignore_skip"):
+    for extra in ("lora_rank", "lora_alpha", "gamma", "ignore_skip"):
         cfg.pop(extra, None)
     (folder / "vae" / "config.json").write_text(json.dumps(cfg, indent=2))
     (folder / "unet" / "diffusion_pytorch_model.safetensors").unlink()  # sd-turbo's UNet is not needed: .pkl has it

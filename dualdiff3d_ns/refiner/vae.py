@@ -149,7 +149,8 @@ class SkipAutoencoder(nn.Module):
             unknown = [t for t in targets if t not in known]
             if unknown:
                 raise ValueError(f"VAE LoRA targets not in this VAE layout: {unknown[:8]}")
-            config = LoraConfig(r=lora_rank, lora_alpha=lora_alpha, init_lora_weights="gaussian", target_modules=targets)
+            config = LoraConfig(r=lora_rank, lora_alpha=lora_alpha, init_lora_weights="gaussian",
+                                target_modules=targets)
             inject_adapter_in_model(config, self, adapter_name=LORA_ADAPTER)
             self.lora_targets = targets
 
