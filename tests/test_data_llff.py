@@ -116,7 +116,8 @@ def test_nerfstudio_datamanager_trains_on_train_views_and_evaluates_on_val_or_te
     from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
 
     dataparser = LLFFDataParserConfig(data=fern, split=SparseSplitConfig(num_train_views=3))
-    for test_mode, eval_names in (("val", ["IMG_4028.png", "IMG_4044.png"]), ("test", ["IMG_4026.png", "IMG_4034.png", "IMG_4042.png"])):
+    expected = {"val": ["IMG_4028.png", "IMG_4044.png"], "test": ["IMG_4026.png", "IMG_4034.png", "IMG_4042.png"]}
+    for test_mode, eval_names in expected.items():
         manager = FullImageDatamanagerConfig(dataparser=dataparser, cache_images="cpu").setup(
             device="cpu", test_mode=test_mode
         )
@@ -130,7 +131,7 @@ def test_the_run_directory_gets_sparse_split_json(fern, tmp_path):
     out.save_dataparser_transform(tmp_path / "dataparser_transforms.json")
     split = json.loads((tmp_path / "sparse_split.json").read_text())
     assert split["train"] == [1, 10, 19] and split["test"] == [0, 8, 16]
-    assert split["image_filenames"]["test"] == ["images_8/IMG_4026.png", "images_8/IMG_4034.png", "images_8/IMG_4042.png"]
+    assert split["image_filenames"]["test"] == [f"images_8/IMG_40{i}.png" for i in (26, 34, 42)]
     assert split["dataparser"] == "llff-data"
 
 

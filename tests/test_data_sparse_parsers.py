@@ -168,7 +168,7 @@ def test_points_move_with_the_cameras(tmp_path):
 
 
 def test_nerfstudio_sparse_passes_sfm_points_through(tmp_path):
-    pytest.importorskip("open3d", reason="nerfstudio reads SfM points with open3d (needs libusb-1.0-0)", exc_type=ImportError)
+    pytest.importorskip("open3d", reason="nerfstudio reads SfM points with open3d (needs libusb)", exc_type=ImportError)
     from plyfile import PlyData, PlyElement
 
     scene = make_nerfstudio(tmp_path / "n", ply_file_path="sparse_pc.ply")
@@ -209,7 +209,7 @@ def test_entry_point_module_loads_while_nerfstudio_builds_its_dataparser_list():
     code = (
         "import nerfstudio.data.datamanagers.full_images_datamanager\n"
         "from nerfstudio.configs.dataparser_configs import all_dataparsers as d\n"
-        "print(type(d['llff-data']).__name__, type(d['blender-sparse']).__name__, type(d['nerfstudio-sparse']).__name__)\n"
+        "print(*(type(d[k]).__name__ for k in ('llff-data', 'blender-sparse', 'nerfstudio-sparse')))\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -71,7 +71,7 @@ class LLFFDataParserConfig(DataParserConfig):
 
 
 def llff_to_opengl(c2w_llff: np.ndarray) -> np.ndarray:
-    """Camera-to-world [..., 3, 4] with LLFF's camera axes (down, right, back) -> nerfstudio/OpenGL (right, up, back)."""
+    """Camera-to-world [..., 3, 4]: LLFF's camera axes (down, right, back) -> nerfstudio/OpenGL (right, up, back)."""
     down, right, back, centre = (c2w_llff[..., i : i + 1] for i in range(4))
     return np.concatenate([right, -down, back, centre], axis=-1)
 

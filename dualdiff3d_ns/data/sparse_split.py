@@ -23,12 +23,26 @@ from nerfstudio.cameras import camera_utils
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.data.errors import DataError
+
+__all__ = [
+    "DataError",
+    "SparseSplitConfig",
+    "sparse_split_indices",
+    "sparse_split_record",
+    "SparseDataparserOutputs",
+    "select_views",
+    "fit_world_to_views",
+    "apply_world_fit",
+    "compose_world_fit",
+    "camera_extent",
+    "check_images_readable",
+    "log_split",
+    "val_is_held_out",
+]
+
 SPLITS = ("train", "val", "test")
 SPLIT_FILE_NAME = "sparse_split.json"
-
-
-class DataError(ValueError):
-    """A dataset on disk (or a split asked of it) is unusable; the message names the file or field."""
 
 
 @dataclass
