@@ -117,7 +117,8 @@ class LLFF(DataParser):
         )
 
     def _image_dir(self, data: Path) -> Path:
-        """The folder whose images match `downscale_factor` (creating a downscaled copy of images/ if needed)."""
+        """The folder to read: images_{d}/ (images/ for d=1), or images/ when images_{d}/ is missing (downscaled
+        later, by `_downscaled_copy`, once the whole scene has been validated)."""
         factor = self.config.downscale_factor
         if factor is None:
             factor = AUTO_DOWNSCALE if (data / f"images_{AUTO_DOWNSCALE}").is_dir() else 1
