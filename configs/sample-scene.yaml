@@ -5,6 +5,7 @@ overrides:
   steps_per_save: 300
   steps_per_eval_image: 100
   steps_per_eval_all_images: 100000  # no full eval during the short run; ns-eval does it
+  pipeline.datamanager.dataparser.downscale_factor: 1   # the sample scene is written at its final size in images/
   pipeline.datamanager.dataparser.split.num_train_views: 6
   pipeline.model.rasterizer_backend: torch
   pipeline.model.num_random: 4000

@@ -62,8 +62,10 @@ def build_trainer_config(method_name: str) -> TrainerConfig:
     """The TrainerConfig of ``dualdiff3d`` or ``dualdiff3d-plain``."""
     if method_name not in ("dualdiff3d", "dualdiff3d-plain"):
         raise ValueError(f"unknown method {method_name!r}; expected 'dualdiff3d' or 'dualdiff3d-plain'")
+    # cache_images="gpu" means "on the training device" (the CPU on CPU machines); nerfstudio's "cpu" option pins
+    # memory, which needs a CUDA driver. Sparse-view scenes are a handful of images.
     datamanager = FullImageDatamanagerConfig(
-        dataparser=LLFFDataParserConfig(), cache_images_type="uint8", cache_images="cpu"
+        dataparser=LLFFDataParserConfig(), cache_images_type="uint8", cache_images="gpu"
     )
     if method_name == "dualdiff3d":
         datamanager = _rro_datamanager(datamanager)

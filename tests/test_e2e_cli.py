@@ -37,6 +37,9 @@ SAMPLE_FLAGS = [
 ]
 
 
+SAMPLE_SPLIT = ["--downscale-factor", "1", "--split.num-train-views", "6"]  # images/ is already 160x120
+
+
 def run(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
     assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
@@ -75,7 +78,7 @@ def sample_scene(workdir) -> Path:
 @pytest.fixture(scope="module")
 def trained(workdir, sample_scene, lpips_weights_dir) -> Path:
     return ns_train(workdir, sample_scene, "dualdiff3d-plain", TRAIN_ITERS, "trained", SAMPLE_FLAGS,
-                    ["--split.num-train-views", "6"])
+                    SAMPLE_SPLIT)
 
 
 def test_ns_train_lists_both_methods(workdir):
@@ -96,7 +99,7 @@ def test_eval_reports_metrics_and_training_learns(workdir, sample_scene, trained
     after = ns_eval(workdir, trained, "trained")
     assert {"psnr", "ssim", "lpips"} <= after.keys()
     untrained = ns_train(workdir, sample_scene, "dualdiff3d-plain", 1, "untrained", SAMPLE_FLAGS,
-                         ["--split.num-train-views", "6"])
+                         SAMPLE_SPLIT)
     before = ns_eval(workdir, untrained, "untrained")
     print(f"sample scene test PSNR: untrained {before['psnr']:.2f} dB -> trained {after['psnr']:.2f} dB")
     assert after["psnr"] >= before["psnr"] + 3.0
