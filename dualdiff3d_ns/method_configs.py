@@ -29,8 +29,9 @@ from nerfstudio.plugins.types import MethodSpecification
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.model import DualDiff3DModelConfig
 
-PRESET_DIR = Path(__file__).resolve().parent / "presets"
-"""Presets shipped with the package (the repository's top-level ``configs/``, installed as dualdiff3d_ns.presets)."""
+PRESET_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""The repository's top-level ``configs/`` (the package is installed editable from its checkout, see README);
+any other preset file is given by path."""
 
 PAPER_ITERATIONS = 60_000
 """30k plain iterations + 30k with a refinement round every 2k (paper §Implementation Details)."""
