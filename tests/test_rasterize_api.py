@@ -97,7 +97,7 @@ def test_chunked_and_checkpointed_equals_unchunked():
     params = [t.requires_grad_() for t in scene(600, W, H, seed=2, scale=0.08)[:5]]
     viewmats, Ks = scene(1, W, H)[5:]
     big = _render_with_grads(params, viewmats, Ks, W, H, TorchRasterConfig(memory_budget_mb=4096))
-    small = _render_with_grads(params, viewmats, Ks, W, H, TorchRasterConfig(memory_budget_mb=0.05))
+    small = _render_with_grads(params, viewmats, Ks, W, H, TorchRasterConfig(memory_budget_mb=0.5))
     assert not big[3]["checkpointed"] and small[3]["checkpointed"]
     assert torch.allclose(big[0], small[0], atol=1e-6) and torch.allclose(big[1], small[1], atol=1e-6)
     for g_big, g_small in zip(big[2], small[2]):

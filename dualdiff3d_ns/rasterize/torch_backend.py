@@ -18,12 +18,14 @@ image does not fit the budget, each chunk is recomputed in backward (activation 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
@@ -44,14 +46,21 @@ class TorchRasterConfig:
     memory_budget_mb: float = 1024.0
     """autograd memory one chunk of pixel blocks may use (MiB); also the threshold above which chunks are
     recomputed in backward instead of being kept."""
-    block_size: int = 8
+    block_size: int = 4
     """edge of the pixel sub-blocks the tiles are processed in (px); must divide tile_size."""
-    pad_ratio: float = 0.6
+    pad_ratio: float = 0.8
     """a chunk only takes blocks with at least this fraction of its longest Gaussian list (bounds padding waste)."""
     checkpoint: str = "auto"
     """"auto": recompute chunks in backward only when the whole image exceeds the budget; "always"; "never"."""
     bytes_per_pair: int = 96
     """estimated autograd bytes per (pixel, Gaussian) pair, used to turn the budget into a chunk size."""
+
+
+@functools.lru_cache(maxsize=None)
+def _below(value: float, dtype: torch.dtype) -> float:
+    """The largest ``dtype`` number below ``value``: ``x > _below(v)`` is ``x >= v`` in that dtype."""
+    v = torch.tensor(value, dtype=dtype)
+    return torch.nextafter(v, torch.zeros_like(v)).item()
 
 
 class TorchRasterInputError(ValueError):
@@ -358,15 +367,16 @@ def composite_blocks(basis: Tensor, quad: Tensor, feats: Tensor, absgrad_hook=No
     log_alpha = torch.matmul(basis, quad)  # [B, P, L]: log(o) - sigma
     if absgrad_hook is not None and log_alpha.requires_grad:
         log_alpha.register_hook(absgrad_hook)
-    alpha = torch.clamp_max(torch.exp(log_alpha), ALPHA_MAX)
+    # F.threshold keeps x > t (one fused op, cheaper than where); t just below 1/255 keeps alpha >= 1/255.
     # gsplat also skips sigma < 0, which for a positive-definite conic only happens through rounding at the
     # centre; the expanded form rounds differently there, so that test would drop valid centre pixels.
-    alpha = torch.where(alpha >= ALPHA_MIN, alpha, 0.0)
+    alpha = F.threshold(torch.clamp_max(torch.exp(log_alpha), ALPHA_MAX), _below(ALPHA_MIN, log_alpha.dtype), 0.0)
     one_minus = 1.0 - alpha
     T_incl = torch.cumprod(one_minus, dim=-1)  # transmittance after each Gaussian
     # Early stop: the first Gaussian whose T_incl <= T_MIN and all behind it are not composited. T_incl only
-    # decreases, so the composited set is the prefix where T_incl > T_MIN.
-    w = torch.where(T_incl > T_MIN, alpha * (T_incl / one_minus), 0.0)  # alpha_i T_i
+    # decreases, so the composited set is the prefix where T_incl > T_MIN; there w_i = alpha_i T_i
+    # = T_incl_i alpha_i / (1 - alpha_i), and zeroing T_incl elsewhere zeroes w.
+    w = F.threshold(T_incl, T_MIN, 0.0) * (alpha / one_minus)
     return torch.bmm(w, feats)
 
 
@@ -393,23 +403,29 @@ class _AbsGradAccumulator:
         self.means2d = means2d
         self.n = means2d.shape[0] * means2d.shape[1]
         self.acc = torch.zeros(self.n + 1, 2, dtype=means2d.dtype, device=means2d.device)
-        self.u = basis[:, 1, None]  # [P, 1] block-local pixel offsets
-        self.v = basis[:, 2, None]
+        self.basis = basis[:, :3]  # [P, 3]: 1, u, v
         means2d.absgrad = torch.zeros_like(means2d.detach())
         means2d.register_hook(self._publish)
 
     def hook_for(self, ids: Tensor, mx: Tensor, my: Tensor, conic: Tensor):
-        """Hook on a chunk's per-pair log(alpha) = log(o) - sigma: the per-pixel gradient wrt the mean is
-        -g * (Q d); only its magnitude is kept."""
-        mx, my, conic = mx.detach()[:, None, :], my.detach()[:, None, :], conic.detach()[:, None, :, :]
+        """Hook on a chunk's per-pair g = dL/d log(alpha), log(alpha) = log(o) - sigma.
+
+        Per pixel, dL/d mean = -g Q d with d = mean - pixel; Q d is linear in the pixel offset (u, v):
+        (a mx + b my - a u - b v, b mx + c my - b u - c v), so it is one small matmul, not a per-pair recompute.
+        """
+        with torch.no_grad():
+            a, b, c = conic.detach().unbind(-1)
+            mx, my = mx.detach(), my.detach()
+            coef = torch.stack(
+                [torch.stack([a * mx + b * my, -a, -b], dim=1), torch.stack([b * mx + c * my, -b, -c], dim=1)],
+                dim=1,
+            )  # [B, 2, 3, L]
 
         def hook(g: Tensor):
-            dx = mx - self.u  # [B, P, L] mean - pixel
-            dy = my - self.v
-            a, b, c = conic[..., 0], conic[..., 1], conic[..., 2]
-            gx = (g * (a * dx + b * dy)).abs().sum(dim=1)  # [B, L]
-            gy = (g * (b * dx + c * dy)).abs().sum(dim=1)
-            self.acc.index_add_(0, ids.reshape(-1), torch.stack([gx, gy], dim=-1).reshape(-1, 2))
+            with torch.no_grad():
+                per_pixel = torch.matmul(self.basis, coef) * g[:, None]  # [B, 2, P, L]
+                summed = torch.linalg.vector_norm(per_pixel, ord=1, dim=2)  # sum over pixels of |.|, [B, 2, L]
+                self.acc.index_add_(0, ids.reshape(-1), summed.transpose(1, 2).reshape(-1, 2))
 
         return hook
 
