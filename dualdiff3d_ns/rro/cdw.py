@@ -149,8 +149,9 @@ def reprojection_error(
 
     Args:
         refined: I_refine [3, H, W]. depth: D_novel [H, W] (z-depth). K, camera_to_world: the novel camera.
-        ref_images: I_ref^j [J, 3, H', W'] with ref_Ks [J, 3, 3], ref_camera_to_worlds [J, 3, 4].
-        ref_depths: [J, H', W'] depth of each training view (rendered): the occlusion check; None skips it.
+        ref_images: I_ref^j [J, 3, H', W'] (or a list, when sizes differ) with ref_Ks [J, 3, 3],
+            ref_camera_to_worlds [J, 3, 4].
+        ref_depths: [J, H', W'] (or a list) depth of each training view (rendered): the occlusion check; None skips it.
         valid: [H, W] bool, pixels of the novel view that have a surface to reproject (None: all).
     Returns:
         e_proj [H, W] (0 where N_u = 0) and N_u [H, W] (number of valid projections, long).
@@ -164,7 +165,7 @@ def reprojection_error(
     base_valid = torch.isfinite(depth) & (depth > 0)
     if valid is not None:
         base_valid = base_valid & valid.to(torch.bool)
-    for j in range(ref_images.shape[0]):
+    for j in range(len(ref_images)):
         img = ref_images[j]
         hj, wj = img.shape[-2:]
         x, y, z = project(points, ref_Ks[j], ref_camera_to_worlds[j])

@@ -43,9 +43,9 @@ class RROConfig:
     cdw: CDWConfig = field(default_factory=CDWConfig)
     """Confidence-Driven Weighting: the confidence_mask M and the pixel / image filters."""
     real_view_ratio: float = 0.6
-    """Share of training iterations on real views while the pool is in use. nerfstudio trains one image per
-    iteration, so real and pseudo-views are interleaved deterministically: any n consecutive iterations hold
-    floor or ceil of n·ratio real views. Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
+    """Share of real views while the pool is in use. nerfstudio trains one image per iteration, so a "batch" is a
+    block of d consecutive iterations (ratio = 1 - p/d, d = 5 for 0.6) holding exactly ratio·d real views, the p
+    pseudo-views at seeded positions. Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
     pseudo_view_loss_weight: float = 1.0
     """Weight of L_refine of a pseudo-view relative to the real-view loss (not in the paper: equal weight)."""
     lpips_weight: float = 0.1

@@ -1,0 +1,105 @@
+"""The RRO datamanager on real LLFF data (fern, 3 training views): which views validate (held-out / train /
+leave-one-out, never test), PSF and the refiner see training views only, pseudo-views reach the model as
+confidence-weighted batches, and the pool lives in the (weights_only-loadable) pipeline state dict."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
+from dualdiff3d_ns.data.sparse_split import SparseSplitConfig
+from dualdiff3d_ns.rro.config import RROConfig
+from dualdiff3d_ns.rro.datamanager import RRODatamanager, RRODatamanagerConfig, RROConfigError
+from tests.conftest import shared_path
+
+
+def _datamanager(test_mode: str = "val", validation: str = "held-out", **rro) -> RRODatamanager:
+    fern = shared_path("data", "llff", "fern")
+    config = RRODatamanagerConfig(
+        dataparser=LLFFDataParserConfig(data=fern, split=SparseSplitConfig(num_train_views=3, validation=validation)),
+        cache_images="gpu",  # the training device (CPU here); nerfstudio's "cpu" cache pins memory (needs CUDA)
+        cache_images_type="uint8",
+        rro=RROConfig(**rro),
+    )
+    return config.setup(device="cpu", test_mode=test_mode)
+
+
+def _files(dataset) -> set:
+    return {Path(f).name for f in dataset._dataparser_outputs.image_filenames}
+
+
+def test_auto_validates_on_held_out_views_that_are_neither_train_nor_test():
+    dm = _datamanager()
+    loop = dm.rro_loop
+    assert loop.validation_mode == "held-out"
+    test = {Path(f).name for f in dm.dataparser.get_dataparser_outputs(split="test").image_filenames}
+    val, train = _files(dm.eval_dataset), _files(dm.train_dataset)
+    assert len(loop.validation_views) == len(val) > 0 and not val & test and not val & train
+    # PSF sources, refiner references and reprojection targets are exactly the training cameras.
+    assert torch.equal(loop.train_views.cameras.camera_to_worlds, dm.train_dataset.cameras.camera_to_worlds)
+    assert loop.train_views.indices == [0, 1, 2]
+
+
+def test_without_held_out_views_auto_falls_back_to_training_views_and_held_out_is_refused():
+    dm = _datamanager(validation="train")  # the dataparser's val split is the training views
+    assert dm.rro_loop.validation_mode == "train"
+    assert torch.equal(dm.rro_loop.validation_views.cameras.camera_to_worlds, dm.train_dataset.cameras.camera_to_worlds)
+    with pytest.raises(RROConfigError, match="rro.validation_views=held-out"):
+        _datamanager(validation="train", validation_views="held-out")
+
+
+def test_leave_one_out_withholds_one_training_view_from_training_psf_and_cdw():
+    dm = _datamanager(validation_views="leave-one-out", leave_one_out_index=1)
+    loop = dm.rro_loop
+    assert loop.validation_mode == "leave-one-out" and loop.validation_views.indices == [1]
+    assert loop.train_views.indices == [0, 2]
+    seen = {dm.next_train(step)[0].metadata["cam_idx"] for step in range(12)}
+    assert seen == {0, 2}
+    with pytest.raises(RROConfigError, match="leave_one_out_index"):
+        _datamanager(validation_views="leave-one-out", leave_one_out_index=5)
+
+
+def test_pseudo_views_reach_the_model_as_confidence_weighted_batches():
+    dm = _datamanager(real_view_ratio=0.5, lpips_weight=0.25)
+    h, w = 20, 30
+    dm.pool.add(torch.eye(4)[:3], torch.tensor([25.0, 25.0, w / 2, h / 2]), torch.rand(h, w, 3), torch.full((h, w), 0.7), 0)
+    dm.rro_loop.pseudo_active = True
+    batches = [dm.next_train(step) for step in range(8)]
+    pseudo = [(cam, b) for cam, b in batches if "confidence_mask" in b]
+    assert len(pseudo) == 4  # ratio 0.5: one pseudo-view in every block of 2 iterations
+    camera, batch = pseudo[0]
+    assert camera.shape == (1,) and int(camera.width) == w and int(camera.height) == h
+    assert camera.metadata is None  # no training index: the camera optimizer leaves pseudo-views alone
+    assert batch["image"].dtype == torch.uint8 and batch["image"].shape == (h, w, 3)
+    assert batch["confidence_mask"].shape == (h, w, 1) and torch.allclose(batch["confidence_mask"], torch.tensor(0.7), atol=1e-3)
+    assert batch["lpips_weight"] == 0.25 and batch["loss_weight"] == 1.0
+    real = [b for _, b in batches if "confidence_mask" not in b]
+    assert all(b["image"].shape[:2] == (378, 504) for b in real)
+
+
+def test_the_pool_and_loop_state_ride_in_the_state_dict_and_load_weights_only(tmp_path):
+    dm = _datamanager()
+    for r in range(2):
+        dm.pool.add(torch.eye(4)[:3], torch.tensor([25.0, 25.0, 8.0, 6.0]), torch.rand(12, 16, 3), torch.rand(12, 16), r)
+    dm.rro_loop.rounds_done = [0, 1]
+    dm.rro_loop.pseudo_active = True
+    torch.save(dm.state_dict(), tmp_path / "dm.ckpt")
+    state = torch.load(tmp_path / "dm.ckpt", weights_only=True)
+    assert "_extra_state" in state
+    fresh = _datamanager()
+    fresh.load_state_dict(state)
+    assert len(fresh.pool) == 2 and fresh.rro_loop.rounds_done == [0, 1] and fresh.rro_loop.pseudo_active
+    assert all(torch.equal(a, b) for a, b in zip(fresh.pool.images, dm.pool.images))
+    # ns-eval builds the datamanager in test mode: no RRO loop (nothing validates on test), but the pool loads.
+    evaluating = _datamanager(test_mode="test")
+    evaluating.load_state_dict(state)
+    assert evaluating.rro_loop is None and len(evaluating.pool) == 2
+    assert evaluating.get_extra_state()["loop"]["rounds_done"] == [0, 1]
+
+
+def test_missing_refiner_weights_fail_at_setup_naming_the_field(tmp_path):
+    with pytest.raises(RROConfigError, match="rro.refiner_weights"):
+        _datamanager(refiner_weights=tmp_path / "no-such-weights")

@@ -1,0 +1,161 @@
+"""End to end on CPU: ``ns-train dualdiff3d`` on the sample scene runs several refinement rounds with the tiny
+refiner, logs every decision, writes the pool and RRO state into its checkpoints (never the refiner), resumes from a
+mid-RRO checkpoint with the same pool and goes on with the rounds, and ``ns-eval`` evaluates the result."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import List
+
+import pytest
+import torch
+import yaml
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+ITERS, MID = 100, 50  # rounds at 40, 60, 80; a checkpoint at 50, inside round 0's validation window
+FLAGS = [
+    "--vis", "tensorboard", "--logging.steps-per-log", "1",
+    "--steps-per-eval-image", "1000", "--steps-per-eval-all-images", "100000",
+    "--save-only-latest-checkpoint", "False",
+    # nerfstudio's "cpu" image cache pins memory, which needs a CUDA driver; "gpu" means the training device.
+    "--pipeline.datamanager.cache-images", "gpu",
+    "--pipeline.model.rasterizer-backend", "torch", "--pipeline.model.num-downscales", "0",
+    "--pipeline.model.num-random", "2000", "--pipeline.model.warmup-length", "30",
+    "--pipeline.model.refine-every", "15", "--pipeline.model.sh-degree-interval", "50",
+    "--pipeline.model.stop-split-at", "80", "--optimizers.means.scheduler.max-steps", str(ITERS),
+    "--pipeline.datamanager.rro.refine-start", "40", "--pipeline.datamanager.rro.refine-every", "20",
+    "--pipeline.datamanager.rro.validate-every", "5", "--pipeline.datamanager.rro.psf.num-candidates", "3",
+    "--pipeline.datamanager.rro.num-refine-samples", "2",
+    # The tiny refiner has random weights: CDW rightly distrusts it (mean M ~ 0.3), so the filters are loosened
+    # here to let views into the pool and exercise the confidence-weighted loss.
+    "--pipeline.datamanager.rro.cdw.pixel-threshold", "0.1",
+    "--pipeline.datamanager.rro.cdw.min-mean-confidence", "0.1",
+    "--pipeline.datamanager.rro.cdw.min-kept-fraction", "0.1",
+]
+DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+
+
+def run(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[str]) -> Path:
+    cmd = [str(BIN / "ns-train"), "dualdiff3d", "--data", str(data), "--output-dir", str(workdir / "outputs"),
+           "--experiment-name", "rro", "--timestamp", timestamp, "--max-num-iterations", str(iters),
+           "--steps-per-save", str(MID), *FLAGS, *extra, *DATA]
+    run(cmd, timeout=1500, cwd=workdir)
+    return workdir / "outputs" / "rro" / "dualdiff3d" / timestamp
+
+
+def checkpoint(run_dir: Path, step: int) -> dict:
+    return torch.load(run_dir / "nerfstudio_models" / f"step-{step:09d}.ckpt", map_location="cpu", weights_only=False)
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("rro-e2e")
+
+
+@pytest.fixture(scope="module")
+def sample_scene(workdir) -> Path:
+    scene = workdir / "sample"
+    run([str(BIN / "dualdiff3d-sample"), str(scene)], timeout=300, cwd=workdir)
+    return scene
+
+
+@pytest.fixture(scope="module")
+def trained(workdir, sample_scene, lpips_weights_dir) -> Path:
+    return ns_train(workdir, sample_scene, "full", ITERS, [])
+
+
+def test_training_runs_refinement_rounds_and_logs_every_decision(trained):
+    summary = json.loads((trained / "rro_summary.json").read_text())
+    assert summary["rounds"] == 3 and summary["rounds_skipped"] == 0
+    assert summary["validation_views"] == "held-out"  # the sample scene has views that are neither train nor test
+    split = json.loads((trained / "sparse_split.json").read_text())
+    assert not set(split["val"]) & set(split["test"]) and not set(split["val"]) & set(split["train"])
+    events = [json.loads(line) for line in (trained / "rro_log.jsonl").read_text().splitlines()]
+    decisions = [e for e in events if e["event"] == "decision"]
+    assert len(decisions) == 3 * 3 == summary["accepted_views"] + summary["rejected_views"]
+    assert summary["accepted_views"] > 0
+    for d in decisions:
+        assert {"mean_confidence", "kept_fraction", "projected_fraction", "mean_c_var", "mean_c_diff", "mean_c_proj",
+                "reason", "reference"} <= d.keys()
+        assert d["reference"] in range(6)  # references are training views
+    validations = [e["step"] for e in events if e["event"] == "validation"]
+    assert validations == list(range(40, ITERS, 5))
+    rollbacks = [e for e in events if e["event"] == "rollback"]
+    assert len(rollbacks) == summary["rollbacks"]
+
+
+def test_tensorboard_shows_rounds_images_and_the_pseudo_view_loss(trained):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(next(trained.glob("events.out.tfevents.*"))), size_guidance={"images": 0, "scalars": 0})
+    acc.Reload()
+    scalars, images = set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
+    assert {"RRO/validation_psnr", "RRO/accepted_views", "RRO/rejected_views", "RRO/pool_size"} <= scalars
+    assert "Train Loss Dict/pseudo_l1" in scalars and "Train Loss Dict/pseudo_lpips" in scalars
+    for name in ("low_quality_render", "refined", "reference", "M", "c_var", "c_diff", "c_proj"):
+        assert f"RRO/view_0/{name}" in images
+
+
+def test_checkpoints_hold_the_pool_and_rro_state_but_not_the_refiner(trained):
+    state = checkpoint(trained, MID)["pipeline"]
+    extra = state["datamanager._extra_state"]
+    pool, loop = extra["pool"], extra["loop"]
+    assert loop["rounds_done"] == [0] and len(pool["images"]) == len(pool["confidence_masks"]) == pool["rounds"].numel()
+    assert loop["rollback_state"]["round"] == 0 and loop["rollback_state"]["step"] == 40
+    assert loop["refiner"] == {"weights": None, "mode": "dualdiff"}
+    assert all(k.startswith("_model.") or k.startswith("datamanager.") for k in state)
+    assert not any("unet" in k or "vae" in k or "refiner" in k for k in state)
+
+
+def test_resume_from_a_mid_rro_checkpoint_restores_the_pool_and_continues_rounds(workdir, sample_scene, trained):
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    saved = checkpoint(trained, MID)["pipeline"]["datamanager._extra_state"]
+    config: TrainerConfig = yaml.load((trained / "config.yml").read_text(), Loader=yaml.Loader)
+    config.load_dir = trained / "nerfstudio_models"
+    config.load_step = MID
+    config.vis = "tensorboard"
+    config.output_dir = workdir / "resume-check"
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    datamanager = trainer.pipeline.datamanager
+    restored = datamanager.pool.state_dict()
+    assert len(restored["images"]) == len(saved["pool"]["images"])
+    for key in ("camera_to_worlds", "intrinsics", "rounds", "reference_indices"):
+        assert torch.equal(restored[key], saved["pool"][key])
+    assert all(torch.equal(a, b) for a, b in zip(restored["images"], saved["pool"]["images"]))
+    assert all(torch.equal(a, b) for a, b in zip(restored["confidence_masks"], saved["pool"]["confidence_masks"]))
+    loop = datamanager.rro_loop
+    assert loop.rounds_done == [0] and loop.cache.has_state and loop.history == saved["loop"]["history"]
+    # nerfstudio builds the optimizers before loading, and splatfacto's load_state_dict makes new Parameters: the
+    # loop's first callback points the optimizers back at the Parameters the model renders.
+    model, optimizers = trainer.pipeline.model, trainer.optimizers
+    loop.before_iteration(MID + 1, model, optimizers)
+    for name, param in model.gauss_params.items():
+        assert optimizers.optimizers[name].param_groups[0]["params"][0] is param
+
+    resumed = ns_train(workdir, sample_scene, "resumed", ITERS - MID - 1,
+                       ["--load-dir", str(trained / "nerfstudio_models"), "--load-step", str(MID)])
+    summary = json.loads((resumed / "rro_summary.json").read_text())
+    assert [h["round"] for h in summary["history"]] == [0, 1, 2]  # round 0 from the checkpoint, 1 and 2 after
+    assert [h["step"] for h in summary["history"]] == [40, 60, 80]
+
+
+def test_ns_eval_evaluates_the_refined_scene(workdir, trained):
+    out = workdir / "eval.json"
+    run([str(BIN / "ns-eval"), "--load-config", str(trained / "config.yml"), "--output-path", str(out)], timeout=600,
+        cwd=workdir)
+    results = json.loads(out.read_text())["results"]
+    assert {"psnr", "ssim", "lpips"} <= results.keys() and results["psnr"] > 5.0

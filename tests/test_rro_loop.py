@@ -1,0 +1,197 @@
+"""The RRO loop on the real 3DGS model (CPU, torch rasterizer) with the tiny refiner: a round renders, refines and
+pools PSF views; real and pseudo-views mix at the configured ratio; three non-improving validations roll the scene
+back bit-exactly and discard the round's views; a non-finite refiner or an OOM skips the round without touching
+the scene or the pool."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+from gsplat.strategy.ops import duplicate
+
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.scene_box import SceneBox
+from nerfstudio.engine.optimizers import Optimizers
+
+from dualdiff3d_ns.method_configs import _optimizers
+from dualdiff3d_ns.model import DualDiff3DModelConfig
+from dualdiff3d_ns.rro.cdw import CDWConfig
+from dualdiff3d_ns.rro.config import RROConfig
+from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
+from dualdiff3d_ns.rro.pool import PseudoViewPool
+from dualdiff3d_ns.rro.psf import PSFConfig
+
+W, H = 24, 16
+
+
+def _model():
+    aabb = torch.tensor([[-1.0, -1.0, -3.0], [1.0, 1.0, -1.0]])
+    config = DualDiff3DModelConfig(rasterizer_backend="torch", num_random=200, sh_degree=0, num_downscales=0)
+    return config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb})
+
+
+def _cameras(xs) -> Cameras:
+    c2w = torch.eye(4)[:3][None].repeat(len(xs), 1, 1)
+    c2w[:, 0, 3] = torch.tensor(xs)
+    return Cameras(camera_to_worlds=c2w, fx=20.0, fy=20.0, cx=W / 2, cy=H / 2, width=W, height=H,
+                   camera_type=CameraType.PERSPECTIVE)
+
+
+def _views(model, xs, noise: float, seed: int) -> ViewSet:
+    """Real views: the model's own renders plus noise (so PSNR is finite and any change of the scene lowers it)."""
+    cams = _cameras(xs)
+    gen = torch.Generator().manual_seed(seed)
+    images = []
+    model.eval()
+    with torch.no_grad():
+        for i in range(len(xs)):
+            rgb = model.get_outputs(cams[i : i + 1])["rgb"]
+            images.append(((rgb + noise * torch.randn(rgb.shape, generator=gen)).clamp(0, 1) * 255).round().to(torch.uint8))
+    model.train()
+    return ViewSet(cameras=cams, images=images, indices=list(range(len(xs))))
+
+
+_REFINERS = {}
+
+
+def _tiny_refiner(device):
+    """The package's tiny random-weight refiner (built once per session: importing diffusers dominates)."""
+    if str(device) not in _REFINERS:
+        from dualdiff3d_ns.refiner import load_refiner
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "tiny random-weight refiner" warning: that is what the tests want
+            _REFINERS[str(device)] = load_refiner(None, device=device, mode="dualdiff")
+    return _REFINERS[str(device)]
+
+
+def _loop(model, cdw: bool = True, refiner_factory=_tiny_refiner, **overrides) -> RROLoop:
+    cfg = RROConfig(refine_start=0, refine_every=40, refine_stop=80, validate_every=10, num_refine_samples=2,
+                    psf=PSFConfig(num_candidates=2), cdw=CDWConfig(enabled=cdw), **overrides)
+    train = _views(model, [-0.2, 0.0, 0.2], noise=0.02, seed=0)
+    val = _views(model, [-0.1, 0.1], noise=0.02, seed=1)
+    loop = RROLoop(cfg, PseudoViewPool(), train, val, "held-out", refiner_factory)
+    loop.set_schedule(None)
+    return loop
+
+
+def _params(model):
+    return {k: v.detach().clone() for k, v in model.gauss_params.items()}
+
+
+def test_a_round_renders_refines_and_pools_psf_views():
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=False)
+    before = _params(model)
+    loop.before_iteration(0, model, optimizers)
+    assert loop.rounds_done == [0] and len(loop.pool) == 2 and loop.pseudo_active
+    assert all(torch.equal(before[k], v.detach()) for k, v in model.gauss_params.items())  # rendering never trains
+    assert model.training  # the eval-mode renders put the model back in training mode
+    view = loop.pool.get(0)
+    assert view["image"].shape == (H, W, 3) and torch.equal(view["confidence_mask"], torch.ones(H, W, 1))
+    decisions = loop.decisions
+    assert len(decisions) == 2 and all(d["accepted"] and d["round"] == 0 for d in decisions)
+    assert {d["reference"] for d in decisions} <= {0, 1, 2}
+    assert loop.history[0]["accepted"] == 2 and loop.history[0]["status"] == "ok"
+    # With CDW on, the tiny random-weight refiner's output disagrees with the real views: every view is weighed
+    # and the decision recorded; its terms are in [0, 1].
+    loop_on = _loop(model, cdw=True)
+    loop_on.before_iteration(0, model, optimizers)
+    for d in loop_on.decisions:
+        assert 0.0 <= d["mean_c_var"] <= 1.0 and 0.0 <= d["mean_c_proj"] <= 1.0 and d["projected_fraction"] > 0.5
+
+
+def test_pseudo_views_mix_with_real_views_at_the_configured_ratio():
+    model = _model()
+    loop = _loop(model, cdw=False, real_view_ratio=0.6)
+    for i in range(4):
+        loop.pool.add(torch.eye(4)[:3], torch.tensor([20.0, 20.0, W / 2, H / 2]), torch.rand(H, W, 3), torch.ones(H, W), 0)
+    assert loop.pseudo_view_index(3) is None  # not in use before a round activates the pool
+    loop.pseudo_active = True
+    picks = [loop.pseudo_view_index(s) for s in range(400)]
+    for block in range(0, 400, 5):  # every block of 5 iterations: exactly 3 real views, 2 pseudo-views
+        assert sum(p is None for p in picks[block : block + 5]) == 3
+    served = [p for p in picks if p is not None]
+    assert sorted(set(served)) == [0, 1, 2, 3] and all(served.count(i) == 40 for i in range(4))
+    assert any(picks[s] is not None for s in range(0, 400, 10)), "pseudo-views must not alias with periodic steps"
+    assert picks == [loop.pseudo_view_index(s) for s in range(400)]  # a function of the step: resumable
+
+
+def test_three_non_improving_validations_roll_back_exactly_and_discard_the_round():
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=False)
+    loop.before_iteration(0, model, optimizers)  # baseline validation + round 0 (cache, refine, pool)
+    cached = _params(model)
+    assert len(loop.pool) == 2 and loop.monitor.watching
+    # The round "trains" badly: gsplat densifies (new Parameters) and the scene drifts away from the real views.
+    grow = torch.zeros(len(model.gauss_params["means"]), dtype=torch.bool)
+    grow[:50] = True
+    duplicate(model.gauss_params, optimizers.optimizers, model.strategy_state, grow)
+    with torch.no_grad():
+        model.gauss_params["features_dc"].add_(1.5)
+    for step in (10, 20):
+        loop.before_iteration(step, model, optimizers)
+        assert loop.rollbacks == 0
+    loop.before_iteration(30, model, optimizers)
+    assert loop.rollbacks == 1 and len(loop.pool) == 0 and not loop.pseudo_active
+    assert loop.pseudo_view_index(31) is None  # real views only until the next round
+    for name, value in cached.items():
+        assert torch.equal(model.gauss_params[name].detach(), value)
+        assert optimizers.optimizers[name].param_groups[0]["params"][0] is model.gauss_params[name]
+    assert loop.history[0]["rolled_back_at"] == 30
+    loop.before_iteration(40, model, optimizers)  # the next round starts from the restored scene
+    assert loop.rounds_done == [0, 1] and len(loop.pool) == 2 and loop.pseudo_active
+
+
+class _NonFiniteRefiner:
+    """Fault injection: the refiner returns NaN."""
+
+    def refine(self, rendered, refs, num_samples=3, generator=None):
+        return torch.full((rendered.shape[0], num_samples, *rendered.shape[1:]), float("nan"))
+
+
+class _OutOfMemoryRefiner:
+    """Fault injection: the refiner runs out of CUDA memory."""
+
+    def refine(self, rendered, refs, num_samples=3, generator=None):
+        raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
+
+
+@pytest.mark.parametrize("refiner", [_NonFiniteRefiner, _OutOfMemoryRefiner])
+def test_a_faulty_refiner_skips_the_round_and_leaves_scene_and_pool_intact(refiner):
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=False, refiner_factory=lambda device: refiner())
+    loop.pool.add(torch.eye(4)[:3], torch.tensor([20.0, 20.0, W / 2, H / 2]), torch.rand(H, W, 3), torch.ones(H, W), -1)
+    pool_before = loop.pool.state_dict()
+    params_before = _params(model)
+    with pytest.warns(UserWarning, match="skipped"):
+        loop.before_iteration(0, model, optimizers)
+    assert loop.history[0]["status"].startswith("skipped") and loop.history[0]["accepted"] == 0
+    assert len(loop.pool) == 1 and torch.equal(loop.pool.state_dict()["images"][0], pool_before["images"][0])
+    assert all(torch.equal(params_before[k], v.detach()) for k, v in model.gauss_params.items())
+    assert model.training and not loop.monitor.watching  # nothing new to validate against
+    loop.before_iteration(10, model, optimizers)  # training goes on
+
+
+def test_loop_state_round_trips_through_a_weights_only_checkpoint(tmp_path):
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=False)
+    loop.before_iteration(0, model, optimizers)
+    loop.before_iteration(10, model, optimizers)
+    torch.save({"loop": loop.state_dict(), "pool": loop.pool.state_dict()}, tmp_path / "rro.ckpt")
+    state = torch.load(tmp_path / "rro.ckpt", weights_only=True)
+    other = _loop(model, cdw=False)
+    other.pool.load_state_dict(state["pool"])
+    other.load_state_dict(state["loop"])
+    assert other.state_dict()["history"] == loop.state_dict()["history"]
+    assert other.rounds_done == [0] and other.pseudo_active and other.monitor.state_dict() == loop.monitor.state_dict()
+    assert [other.pseudo_view_index(s) for s in range(50)] == [loop.pseudo_view_index(s) for s in range(50)]
+    assert state["loop"]["refiner"] == {"weights": None, "mode": "dualdiff"}
+    assert not math.isnan(other.baseline_psnr)
