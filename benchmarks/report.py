@@ -1,0 +1,482 @@
+"""Report of the sparse-view benchmark (paper §Experiments): the JSON lines of ``benchmarks/sparse_view.py`` ->
+``docs/results.md`` with the paper-style LLFF table (mean ± std over seeds), the cost table (wall time, time inside
+refinement rounds, overhead over plain 3DGS), the 3-view ablation, a PSNR-vs-views plot and, per scene, an image grid
+of one test view (ground truth | each method | one pseudo-view and its CDW mask M).
+
+    python benchmarks/report.py bench/sparse_view.jsonl --out docs/results.md
+    python benchmarks/report.py sparse_view.tar ablation.tar --out docs/results.md   # bundles from the GPU machine
+
+The paper's numbers stand beside ours, marked as reported (not reproduced here). Plots and grids go to
+``<out dir>/<out stem>/`` (docs/results/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import math
+import statistics
+import sys
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+if __package__ in (None, ""):  # run as a file (python benchmarks/report.py): import as the benchmarks package
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "benchmarks"  # noqa: A001 - PEP 366, so the relative imports below work in both cases
+
+from .sparse_view import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, validate_record
+
+# ------------------------------------------------------------------------------------- the paper's numbers (reported)
+PAPER_LLFF: Dict[str, Dict[int, Tuple[float, float, float]]] = {
+    "3DGS": {3: (14.11, 0.3819, 0.4666), 6: (18.69, 0.5687, 0.3237), 9: (20.50, 0.6508, 0.2726)},
+    "DIFIX3D": {3: (15.21, 0.4645, 0.4119), 6: (19.85, 0.6159, 0.2821), 9: (21.53, 0.6807, 0.2410)},
+    "DualDiff3D": {3: (16.34, 0.4981, 0.3835), 6: (20.35, 0.6709, 0.2611), 9: (21.89, 0.7106, 0.2154)},
+}
+"""Paper Table "Objective reconstruction results", LLFF, (PSNR, SSIM, LPIPS), averaged over 8 scenes."""
+PAPER_ROW_OF = {"dualdiff3d-plain": "3DGS", "dualdiff3d-difix": "DIFIX3D", "dualdiff3d": "DualDiff3D"}
+PAPER_ABLATION: Dict[Tuple[str, str], Tuple[float, float, float]] = {
+    ("a", "dualdiff"): (15.43, 0.4649, 0.4031), ("a", "difix"): (15.21, 0.4645, 0.4119),
+    ("b", "dualdiff"): (15.71, 0.4733, 0.3910), ("b", "difix"): (15.44, 0.4699, 0.4100),
+    ("c", "dualdiff"): (16.04, 0.4877, 0.3881), ("c", "difix"): (15.79, 0.4764, 0.4012),
+    ("d", "dualdiff"): (16.34, 0.4981, 0.3835), ("d", "difix"): (15.96, 0.4811, 0.3903),
+}
+"""Paper Table "Ablation results for key components" (LLFF, 3 views), (PSNR, SSIM, LPIPS); its FID is not computed."""
+PAPER_RUNTIME_S = {"3DGS": 6 * 60 + 29, "DIFIX3D": 8 * 60 + 52, "DualDiff3D": 10 * 60 + 40}
+"""Paper Table "Runtime parameters" (reconstruction time, one RTX 4090)."""
+OVERHEAD_GOAL = 1.3
+"""This project's goal for DualDiff3D's wall time over plain 3DGS (the paper's is 10m40s / 6m29s = 1.65x)."""
+METRICS = (("psnr", "PSNR↑", 2), ("ssim", "SSIM↑", 4), ("lpips", "LPIPS↓", 4))
+COLOURS = {"dualdiff3d-plain": "tab:blue", "dualdiff3d-difix": "tab:orange", "dualdiff3d": "tab:green"}
+
+
+# ---------------------------------------------------------------------------------------------------------- inputs
+@dataclass
+class Inputs:
+    """Records of every input file and the images they name (from folders or from bundles)."""
+
+    records: List[Dict[str, Any]] = field(default_factory=list)
+    images: Dict[str, bytes] = field(default_factory=dict)
+    sources: List[str] = field(default_factory=list)
+
+    def image(self, name: Optional[str]):
+        """The PIL image a record names, or None."""
+        if not name or name not in self.images:
+            return None
+        from PIL import Image
+
+        return Image.open(io.BytesIO(self.images[name])).convert("RGB")
+
+
+def _parse_lines(text: str, where: str) -> List[Dict[str, Any]]:
+    import json
+
+    records = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise BenchmarkError(f"{where}:{number}: not JSON ({err.msg})") from None
+        validate_record(record, where=f"{where}:{number}")
+        records.append(record)
+    return records
+
+
+def load_inputs(paths: Sequence[Path]) -> Inputs:
+    """Results files (.jsonl, their images beside them) and bundles (.tar written by sparse_view.py --bundle)."""
+    inputs = Inputs()
+    for path in paths:
+        if not path.exists():
+            raise BenchmarkError(f"{path}: not found")
+        inputs.sources.append(path.name)
+        if tarfile.is_tarfile(path):
+            with tarfile.open(path) as tar:
+                for member in tar.getmembers():
+                    if not member.isfile():
+                        continue
+                    data = tar.extractfile(member).read()
+                    if member.name.endswith(".jsonl"):
+                        inputs.records += _parse_lines(data.decode("utf-8"), f"{path}:{member.name}")
+                    elif member.name.endswith(".png"):
+                        inputs.images[member.name] = data
+            continue
+        records = _parse_lines(path.read_text(encoding="utf-8"), str(path))
+        inputs.records += records
+        for record in records:
+            for name in (record.get("images") or {}).values():
+                if name and name not in inputs.images and (path.parent / name).is_file():
+                    inputs.images[name] = (path.parent / name).read_bytes()
+    return inputs
+
+
+def latest_ok(records: Iterable[Mapping[str, Any]]) -> List[Dict[str, Any]]:
+    """One record per (scene, views, method, seed): the last finished one (later files and lines win)."""
+    chosen: Dict[Tuple, Dict[str, Any]] = {}
+    for r in records:
+        if r["status"] == "ok":
+            chosen[(r["scene"], r["views"], r["method"], r["seed"])] = dict(r)
+    return list(chosen.values())
+
+
+# ------------------------------------------------------------------------------------------------------ statistics
+@dataclass
+class Cell:
+    """One method at one view count: metric means over the common scenes, then mean and std over seeds."""
+
+    mean: Dict[str, float]
+    std: Dict[str, Optional[float]]
+    scenes: List[str]
+    seeds: List[int]
+    iterations: List[int]
+    comparable: bool = True
+    """False when the methods of this view count share no (scene, seed): each is averaged over its own runs."""
+
+
+def aggregate(records: Sequence[Mapping[str, Any]], methods: Sequence[str], views: int) -> Dict[str, Cell]:
+    """Cells of `methods` at `views`, over the (scene, seed) pairs every one of them finished."""
+    rows = [r for r in records if r["views"] == views and r["method"] in methods]
+    present = sorted({r["method"] for r in rows}, key=list(methods).index)
+    pairs = {m: {(r["scene"], r["seed"]) for r in rows if r["method"] == m} for m in present}
+    common = set.intersection(*pairs.values()) if pairs else set()
+    cells = {}
+    for m in present:
+        use = common if common else pairs[m]
+        mine = [r for r in rows if r["method"] == m and (r["scene"], r["seed"]) in use]
+        seeds = sorted({r["seed"] for r in mine})
+        per_seed = {k: [statistics.fmean(r["metrics"][k] for r in mine if r["seed"] == s) for s in seeds]
+                    for k, _, _ in METRICS}
+        cells[m] = Cell(
+            mean={k: statistics.fmean(v) for k, v in per_seed.items()},
+            std={k: (statistics.stdev(v) if len(v) > 1 else None) for k, v in per_seed.items()},
+            scenes=sorted({r["scene"] for r in mine}),
+            seeds=seeds,
+            iterations=sorted({r["iterations"] for r in mine}),
+            comparable=bool(common),
+        )
+    return cells
+
+
+def _fmt(value: Optional[float], digits: int, std: Optional[float] = None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    text = f"{value:.{digits}f}"
+    return f"{text} ± {std:.{digits}f}" if std is not None else text
+
+
+def _first_line(text: Optional[str]) -> str:
+    return text.splitlines()[0] if text else ""
+
+
+def _mean(values: Sequence[Optional[float]]) -> Optional[float]:
+    present = [v for v in values if v is not None]
+    return statistics.fmean(present) if present else None
+
+
+def _minutes(seconds: Optional[float]) -> str:
+    if seconds is None:
+        return "–"
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m}m{s:02d}s"
+
+
+def label_of(method: str, records: Sequence[Mapping[str, Any]] = ()) -> str:
+    if method in METHODS:
+        return METHODS[method].label
+    return next((r["label"] for r in records if r["method"] == method), method)
+
+
+# ---------------------------------------------------------------------------------------------------------- tables
+def main_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MAIN_METHODS) -> str:
+    views = sorted({r["views"] for r in records if r["method"] in methods} | set(PAPER_VIEWS))
+    cells = {v: aggregate(records, methods, v) for v in views}
+    head = "| Method | " + " | ".join(f"{v}-view {name}" for v in views for _, name, _ in METRICS) + " |"
+    lines = [head, "|" + "---|" * (1 + 3 * len(views))]
+    for m in methods:
+        if not any(m in cells[v] for v in views):
+            continue
+        row = [f"{label_of(m, records)} (ours)"]
+        for v in views:
+            cell = cells[v].get(m)
+            for k, _, d in METRICS:
+                row.append(_fmt(cell.mean[k], d, cell.std[k]) + ("" if cell.comparable else " †") if cell else "–")
+        lines.append("| " + " | ".join(row) + " |")
+    for paper in PAPER_LLFF:
+        row = [f"*{paper} (paper, reported)*"]
+        for v in views:
+            values = PAPER_LLFF[paper].get(v)
+            row += [f"*{values[i]:.{d}f}*" if values else "–" for i, (_, _, d) in enumerate(METRICS)]
+        lines.append("| " + " | ".join(row) + " |")
+    notes = []
+    refiners = sorted({f"{label_of(r['method'], records)}: {r['refiner_mode']} refiner, weights {r['refiner_weights']}"
+                       for r in records if r["method"] in methods and r.get("refiner_mode")})
+    if refiners:
+        notes.append("refiner of the RRO runs: " + "; ".join(refiners) + " (weights 'default': the package default, "
+                     "a tiny random-weight refiner until trained DualDiff weights ship — then the RRO rows do not "
+                     "measure the method)")
+    for v in views:
+        for m, cell in cells[v].items():
+            notes.append(f"{v} views, {label_of(m, records)}: {len(cell.scenes)} scene(s) ({', '.join(cell.scenes)}) × "
+                         f"{len(cell.seeds)} seed(s), {'/'.join(str(i) for i in cell.iterations)} iterations")
+    text = "\n".join(lines)
+    if notes:
+        text += "\n\n" + "\n".join(f"- {n}" for n in notes)
+    if any(not c.comparable for cs in cells.values() for c in cs.values()):
+        text += "\n- †: the methods of this view count share no (scene, seed); each is averaged over its own runs"
+    return text
+
+
+def per_scene_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str:
+    present = [m for m in methods if any(r["method"] == m for r in records)]
+    columns = [f"{label_of(m, records)} {name}" for m in present for _, name, _ in METRICS]
+    head = "| Scene | Views | " + " | ".join(columns) + " |"
+    lines = [head, "|" + "---|" * (2 + 3 * len(present))]
+    for scene in sorted({r["scene"] for r in records}):
+        for v in sorted({r["views"] for r in records if r["scene"] == scene}):
+            rows = [r for r in records if r["scene"] == scene and r["views"] == v]
+            cells = aggregate(rows, present, v)
+            row = [scene, str(v)]
+            for m in present:
+                cell = cells.get(m)
+                row += [_fmt(cell.mean[k], d, cell.std[k]) if cell else "–" for k, _, d in METRICS]
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def cost_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MAIN_METHODS) -> str:
+    """Wall time per run, time inside refinement rounds, and the overhead over plain 3DGS on the same
+    (scene, views, seed)."""
+    lines = ["| Method | Views | Runs | Wall time | Train time | Refinement rounds | Time in rounds | Rollbacks | "
+             "× plain 3DGS wall | Peak GPU MB | Card |", "|" + "---|" * 11]
+    plain = {(r["scene"], r["views"], r["seed"]): r["wall_s"] for r in records if r["method"] == "dualdiff3d-plain"}
+    for m in methods:
+        for v in sorted({r["views"] for r in records if r["method"] == m}):
+            rows = [r for r in records if r["method"] == m and r["views"] == v]
+            mean = lambda key: _mean([r.get(key) for r in rows])  # noqa: E731
+            keys = [(r["scene"], r["views"], r["seed"]) for r in rows]
+            ratios = [r["wall_s"] / plain[k] for r, k in zip(rows, keys) if plain.get(k)]
+            overhead = "–"
+            if ratios and m != "dualdiff3d-plain":
+                ratio = statistics.fmean(ratios)
+                overhead = f"{ratio:.2f}×" + ((" ✓" if ratio <= OVERHEAD_GOAL else " ✗") if m == "dualdiff3d" else "")
+            refine, rounds, rollbacks = mean("refine_s"), mean("refine_rounds"), mean("rollbacks")
+            resumed = any(r["segments"] > 1 for r in rows)
+            lines.append("| " + " | ".join([
+                label_of(m, records), str(v), str(len(rows)),
+                _minutes(mean("wall_s")) + (" ‡" if resumed else ""), _minutes(mean("train_s")),
+                _fmt(rounds, 0),
+                "–" if refine is None else f"{_minutes(refine)} ({100 * refine / mean('wall_s'):.0f}%)",
+                _fmt(rollbacks, 1), overhead, _fmt(mean("peak_gpu_mb"), 0),
+                ", ".join(sorted({r["card"] for r in rows})),
+            ]) + " |")
+    for name, seconds in PAPER_RUNTIME_S.items():
+        ratio = seconds / PAPER_RUNTIME_S["3DGS"]
+        lines.append(f"| *{name} (paper, reported)* | – | – | *{_minutes(seconds)}* | – | – | – | – | *{ratio:.2f}×* | – "
+                     "| *RTX 4090* |")
+    return "\n".join(lines) + (
+        f"\n\n- Wall time: the ns-train processes (start-up, data loading, training, checkpoints), not ns-eval. Time in "
+        f"rounds: render + refine (K samples) + CDW of every refinement round (the loop's rro_summary.json); validation "
+        f"and rollback are in the wall time only. Goal: DualDiff3D ≤ {OVERHEAD_GOAL}× plain 3DGS (✓/✗)."
+        + ("\n- ‡: some runs were resumed from a checkpoint in a later command; their wall time adds up every process, "
+           "including steps redone since the last checkpoint." if any(r["segments"] > 1 for r in records) else "")
+    )
+
+
+def ablation_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
+    by_preset = {v.preset: v for v in ABLATION}
+    rows = [r for r in records if r["method"] in by_preset]
+    if not rows:
+        return None
+    views = sorted({r["views"] for r in rows})
+    cells = {v: aggregate(rows, list(by_preset), v) for v in views}
+    lines = []
+    for v in views:
+        lines += [f"**{v} views**", "",
+                  "| Variant | PSF | CDW | DualDiff PSNR↑ | SSIM↑ | LPIPS↓ | DIFIX PSNR↑ | SSIM↑ | LPIPS↓ |", "|" + "---|" * 9]
+        for variant in ("a", "b", "c", "d"):
+            group = {a.refiner: a for a in ABLATION if a.variant == variant}
+            psf, cdw = group["dualdiff"].psf, group["dualdiff"].cdw
+            ours = [f"({variant})", "✓" if psf else "", "✓" if cdw else ""]
+            paper = [f"*({variant}) paper, reported*", "✓" if psf else "", "✓" if cdw else ""]
+            for refiner in ("dualdiff", "difix"):
+                cell = cells[v].get(group[refiner].preset)
+                ours += [_fmt(cell.mean[k], d, cell.std[k]) if cell else "–" for k, _, d in METRICS]
+                reported = PAPER_ABLATION[(variant, refiner)] if v == 3 else None
+                paper += [f"*{reported[i]:.{d}f}*" if reported else "–" for i, (_, _, d) in enumerate(METRICS)]
+            lines.append("| " + " | ".join(ours) + " |")
+            lines.append("| " + " | ".join(paper) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n\nThe paper also reports FID, which this harness does not compute."
+
+
+def summary_table(records: Sequence[Mapping[str, Any]]) -> str:
+    """One row per run (what the harness prints at the end)."""
+    lines = ["| run | status | PSNR | SSIM | LPIPS | wall | in rounds | peak GPU MB | card |", "|" + "---|" * 9]
+    for r in records:
+        if r["status"] != "ok":
+            lines.append(f"| {r['run_id']} | error | | | | | | | {r['card']} |")
+            continue
+        m = r["metrics"]
+        peak = _fmt(r["peak_gpu_mb"], 0)
+        lines.append(f"| {r['run_id']} | ok | {m['psnr']:.2f} | {m['ssim']:.4f} | {m['lpips']:.4f} | {_minutes(r['wall_s'])} | "
+                     f"{_minutes(r['refine_s'])} | {peak} | {r['card']} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------- figures
+def plot_psnr_vs_views(records: Sequence[Mapping[str, Any]], path: Path, methods: Sequence[str] = MAIN_METHODS) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
+    views = sorted({r["views"] for r in records if r["method"] in methods})
+    for m in dict.fromkeys([*methods, *PAPER_ROW_OF]):  # ours, then the paper's rows even where we have no run
+        xs, ys, es = [], [], []
+        for v in views:
+            cell = aggregate(records, methods, v).get(m) if m in methods else None
+            if cell:
+                xs.append(v)
+                ys.append(cell.mean["psnr"])
+                es.append(cell.std["psnr"] or 0.0)
+        colour = COLOURS.get(m)
+        if xs:
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=colour, label=f"{label_of(m, records)} (ours)")
+        paper = PAPER_ROW_OF.get(m)
+        if paper:
+            pv = sorted(PAPER_LLFF[paper])
+            ax.plot(pv, [PAPER_LLFF[paper][v][0] for v in pv], linestyle="--", marker="x", color=colour, alpha=0.7,
+                    label=f"{paper} (paper, reported)")
+    ax.set_xlabel("training views")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.set_xticks(sorted(set(views) | set(PAPER_VIEWS)))
+    scenes = sorted({r["scene"] for r in records if r["method"] in methods})
+    ax.set_title(f"LLFF: ours on {', '.join(scenes)}; paper: mean of 8 scenes", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def image_grid(inputs: Inputs, records: Sequence[Mapping[str, Any]], scene: str, path: Path,
+               methods: Sequence[str] = MAIN_METHODS) -> Optional[Path]:
+    """Rows: view counts of `scene`; columns: ground truth | each method | a pseudo-view and its CDW mask M."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in records if r["scene"] == scene and r["method"] in methods]
+    views = sorted({r["views"] for r in rows})
+    present = [m for m in methods if any(r["method"] == m for r in rows)]
+    if not views:
+        return None
+    columns = ["ground truth"] + [label_of(m, records) for m in present] + ["pseudo-view (refined)", "CDW mask M"]
+    fig, axes = plt.subplots(len(views), len(columns), figsize=(2.2 * len(columns), 1.9 * len(views) + 0.4), dpi=110,
+                             squeeze=False)
+    for i, v in enumerate(views):
+        at_v = [r for r in rows if r["views"] == v]
+        seed = min(r["seed"] for r in at_v)
+        runs = {r["method"]: r for r in at_v if r["seed"] == seed}
+        gt = next((inputs.image(r["images"]["gt"]) for r in runs.values() if r["images"]["gt"]), None)
+        cells: List[Tuple[Any, str]] = [(gt, f"{v} views, seed {seed}")]
+        for m in present:
+            r = runs.get(m)
+            cells.append((inputs.image(r["images"]["render"]) if r else None,
+                          f"PSNR {r['metrics']['psnr']:.2f}" if r else "not run"))
+        order = ("dualdiff3d", "dualdiff3d-difix", *present)  # the mask of DualDiff3D's run when there is one
+        with_mask = [runs[m] for m in order if m in runs and runs[m]["images"]["cdw_mask"]]
+        rro = with_mask[0] if with_mask else None
+        note = f"{label_of(rro['method'], records)}, step {rro.get('cdw_step')}" if rro else "no RRO run"
+        cells.append((inputs.image(rro["images"]["pseudo_view"]) if rro else None, note))
+        cells.append((inputs.image(rro["images"]["cdw_mask"]) if rro else None, note))
+        for j, (image, caption) in enumerate(cells):
+            ax = axes[i][j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if image is not None:
+                ax.imshow(image)
+            else:
+                ax.text(0.5, 0.5, "–", ha="center", va="center", transform=ax.transAxes)
+            ax.set_xlabel(caption, fontsize=7)
+            if i == 0:
+                ax.set_title(columns[j], fontsize=8)
+    test_image = next((r.get("grid_test_image") for r in rows), None)
+    fig.suptitle(f"{scene}: test image {test_image}", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------------- document
+def write_report(inputs: Inputs, out: Path) -> Path:
+    records = latest_ok(inputs.records)
+    if not records:
+        raise BenchmarkError(f"no finished run in {', '.join(inputs.sources)}")
+    assets = out.parent / out.stem
+    rel = lambda p: f"{assets.name}/{p.name}"  # noqa: E731
+    finished = {(r["run_id"], r["config_hash"]) for r in inputs.records if r["status"] == "ok"}
+    errors = [r for r in inputs.records if r["status"] == "error" and (r["run_id"], r["config_hash"]) not in finished]
+    main_methods = [m for m in MAIN_METHODS if any(r["method"] == m for r in records)]
+    others = sorted({r["method"] for r in records} - set(MAIN_METHODS) - {a.preset for a in ABLATION})
+    cards = sorted({r["card"] for r in records})
+    commits = sorted({r["git_commit"] for r in records})
+    dates = sorted(r["finished_at"][:10] for r in records)
+    parts = [
+        "# Sparse-view results (LLFF)",
+        "",
+        f"Generated by `python benchmarks/report.py {' '.join(inputs.sources)}` from {len(records)} finished runs of "
+        f"`benchmarks/sparse_view.py` ({dates[0]} to {dates[-1]}; card: {', '.join(cards)}; commit: "
+        f"{', '.join(c[:12] for c in commits)}). Metrics are ns-eval's (PSNR, SSIM, LPIPS-alex) on the test views "
+        "(every 8th image); the training views are spaced uniformly over the rest (FSGS protocol); mean ± std over "
+        "seeds of the mean over scenes. *Italic rows are the paper's numbers as reported (mean of its 8 LLFF scenes), "
+        "not reproduced here.*",
+    ]
+    if main_methods:
+        plot = plot_psnr_vs_views(records, assets / "psnr_vs_views.png", main_methods)
+        parts += ["", "## Main table", "", main_table(records, main_methods), "", f"![PSNR vs views]({rel(plot)})",
+                  "", "## Per scene", "", per_scene_table(records, main_methods),
+                  "", "## Cost", "", cost_table(records, main_methods)]
+    ablation = ablation_table(records)
+    if ablation:
+        parts += ["", "## Ablation (PSF × CDW, DualDiff vs Difix-mode refiner)", "", ablation]
+    if others:
+        parts += ["", "## Other methods", "", per_scene_table(records, others)]
+    if main_methods:
+        parts += ["", "## Test views", ""]
+        for scene in sorted({r["scene"] for r in records if r["method"] in main_methods}):
+            grid = image_grid(inputs, records, scene, assets / f"grid-{scene}.png", main_methods)
+            if grid:
+                parts += [f"![{scene}]({rel(grid)})", ""]
+    if errors:
+        parts += ["", "## Failed runs", ""]
+        parts += [f"- {r['run_id']} ({r['finished_at']}): {_first_line(r.get('error'))}" for r in errors]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(parts).rstrip() + "\n", encoding="utf-8")
+    return out
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="dualdiff3d-report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("inputs", type=Path, nargs="+", help="results .jsonl files or .tar bundles of sparse_view.py")
+    parser.add_argument("--out", type=Path, default=Path("docs/results.md"), help="markdown file (figures beside it)")
+    args = parser.parse_args(argv)
+    try:
+        path = write_report(load_inputs(args.inputs), args.out)
+    except BenchmarkError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

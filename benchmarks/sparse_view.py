@@ -1,0 +1,1041 @@
+"""Sparse-view benchmark harness (paper §Experiments, LLFF): plain 3DGS vs Difix-mode vs DualDiff3D with 3/6/9 views.
+
+For every scene × number of training views × method × seed it trains through the real CLI (``ns-train METHOD`` or
+``dualdiff3d-train PRESET``, run as ``python -m`` of their modules, so a GPU run takes gsplat's code path), with the
+same sparse split, seed and schedule for every method, evaluates the test views with ``ns-eval`` (PSNR, SSIM,
+LPIPS-alex: nerfstudio's own metric code) and appends one JSON line per run to ``--out``. ``benchmarks/report.py``
+turns the lines into ``docs/results.md``.
+
+    # every LLFF scene under ../shared/data/llff, 3/6/9 views, the three methods, seed 0, the paper's 60k schedule
+    python benchmarks/sparse_view.py --out bench/sparse_view.jsonl
+    # GPU machine (10-minute commands): stop training cleanly after 7 minutes, bring everything back in one tar
+    python3 benchmarks/sparse_view.py --data-root .whl/data/llff --views 3 --deadline-minutes 7 \
+        --out bench/sparse_view.jsonl --bundle $OUT/sparse_view.tar
+    python benchmarks/sparse_view.py --ablation --out bench/ablation.jsonl   # the paper's 3-view PSF x CDW ablation
+
+Resumable: a run whose line is already in ``--out`` (same settings) is skipped; a training that was interrupted
+(``--deadline-minutes``) continues from its last checkpoint (``--load-dir``), a finished training that was not
+evaluated yet is only evaluated. Per run it also saves, next to ``--out``, a small PNG of one test view (and the
+ground truth, and for RRO methods the CDW mask M and the refined image of one pseudo-view, read from the run's
+tensorboard events), and records wall time, nerfstudio's train time, the time inside refinement rounds
+(``rro_summary.json``), peak GPU memory (the trainer's "GPU Memory (MB)" scalar), the git commit and the card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import datetime
+import hashlib
+import io
+import json
+import math
+import os
+import platform
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+if __package__ in (None, ""):  # run as a file (python benchmarks/sparse_view.py): import as the benchmarks package
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "benchmarks"  # noqa: A001 - PEP 366, so the relative imports below work in both cases
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS_DIR = REPO / "configs"
+DEFAULT_DATA_ROOT = REPO.parent / "shared" / "data" / "llff"
+DEFAULT_RUNS_DIR = REPO / "outputs" / "sparse_view"
+SCHEMA_VERSION = 1
+PAPER_VIEWS = (3, 6, 9)
+
+RRO = "pipeline.datamanager.rro"
+"""Where the RRO loop's config (dualdiff3d_ns.rro.config.RROConfig) sits in a method's TrainerConfig."""
+DATAPARSER = "pipeline.datamanager.dataparser"
+DATAPARSER_COMMAND = "llff-data"
+"""The dataparser subcommand every run is given (the benchmark is LLFF); its fields follow it on the command line."""
+
+
+class BenchmarkError(ValueError):
+    """A benchmark setting, scene or result file is unusable; the message names it."""
+
+
+# ---------------------------------------------------------------------------------------------------------- methods
+@dataclass(frozen=True)
+class BenchmarkMethod:
+    """One compared method: a registered nerfstudio method or a preset of configs/, plus dotted overrides."""
+
+    base: str
+    """ns-train method name (dualdiff3d, dualdiff3d-plain, splatfacto, ...) or a preset name / .yaml path."""
+    label: str
+    """Name in tables and plots."""
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    """Dotted TrainerConfig fields set on top of the base (passed as ns-train flags)."""
+
+
+METHODS: Dict[str, BenchmarkMethod] = {
+    "dualdiff3d-plain": BenchmarkMethod("dualdiff3d-plain", "3DGS"),
+    # The paper's DIFIX3D row is its ablation (a) with the DIFIX refiner (identical numbers): the same RRO loop with
+    # the Difix-mode refiner, random poses instead of PSF and M = 1 instead of CDW.
+    "dualdiff3d-difix": BenchmarkMethod(
+        "dualdiff3d", "Difix-mode",
+        {f"{RRO}.refiner_mode": "difix", f"{RRO}.psf.enabled": False, f"{RRO}.cdw.enabled": False},
+    ),
+    "dualdiff3d": BenchmarkMethod("dualdiff3d", "DualDiff3D", {f"{RRO}.refiner_mode": "dualdiff"}),
+    "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
+}
+"""Methods by benchmark name. Any other name is looked up as a preset of configs/ (e.g. the ablation presets)."""
+MAIN_METHODS = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d")
+"""The three columns of the paper's main table, in its order."""
+
+
+@dataclass(frozen=True)
+class AblationVariant:
+    """One cell of the paper's 3-view ablation (Table "Ablation results for key components")."""
+
+    variant: str
+    """The paper's row: (a) neither, (b) PSF, (c) CDW, (d) both."""
+    psf: bool
+    cdw: bool
+    refiner: str
+    """"dualdiff" or "difix" (the paper's two column groups)."""
+
+    @property
+    def preset(self) -> str:
+        return f"ablation-{self.refiner}-{'psf' if self.psf else 'nopsf'}-{'cdw' if self.cdw else 'nocdw'}"
+
+
+ABLATION: Tuple[AblationVariant, ...] = tuple(
+    AblationVariant(variant, psf, cdw, refiner)
+    for refiner in ("dualdiff", "difix")
+    for variant, psf, cdw in (("a", False, False), ("b", True, False), ("c", False, True), ("d", True, True))
+)
+ABLATION_VIEWS = 3
+
+
+def preset_file(name: str) -> Optional[Path]:
+    """The .yaml of a preset: a path, or a name in this checkout's configs/ (or the installed presets)."""
+    path = Path(name)
+    if path.suffix in (".yaml", ".yml"):
+        return path if path.is_file() else None
+    candidate = CONFIGS_DIR / f"{name}.yaml"
+    if candidate.is_file():
+        return candidate
+    try:
+        from dualdiff3d_ns.method_configs import PresetError, preset_path
+
+        return preset_path(name)
+    except (ImportError, PresetError):
+        return None
+
+
+def resolve_method(name: str) -> BenchmarkMethod:
+    """The benchmark method called `name`: an entry of METHODS, else a preset, else a registered nerfstudio method."""
+    if name in METHODS:
+        return METHODS[name]
+    if preset_file(name) is not None:
+        return BenchmarkMethod(name, name)
+    return BenchmarkMethod(name, name)  # a registered method (splatfacto, ...): checked when its config is built
+
+
+def base_config(method: BenchmarkMethod) -> Any:
+    """A fresh TrainerConfig of the method's base as the harness launches it (with the llff-data dataparser)."""
+    from dualdiff3d_ns import method_configs
+    from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
+
+    preset = preset_file(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
+    if method.base in ("dualdiff3d", "dualdiff3d-plain"):
+        config = method_configs.build_trainer_config(method.base)
+    elif preset is not None:
+        config = method_configs.load_preset(preset)
+    else:
+        from nerfstudio.configs.method_configs import all_methods
+
+        if method.base not in all_methods:
+            raise BenchmarkError(
+                f"method {method.base!r}: not a benchmark method ({', '.join(METHODS)}), not a preset of "
+                f"{CONFIGS_DIR} and not a registered nerfstudio method"
+            )
+        config = copy.deepcopy(all_methods[method.base])
+    if not isinstance(config.pipeline.datamanager.dataparser, LLFFDataParserConfig):
+        # The llff-data subcommand on the command line replaces another default dataparser (e.g. splatfacto's).
+        config.pipeline.datamanager.dataparser = LLFFDataParserConfig()
+    return config
+
+
+def launcher(method: BenchmarkMethod) -> List[str]:
+    """The console script (and its first argument) that trains the method."""
+    preset = preset_file(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
+    if preset is not None:
+        return [*tool("dualdiff3d-train"), str(preset)]
+    return [*tool("ns-train"), method.base]
+
+
+CLI_MODULES = {"ns-train": "nerfstudio.scripts.train", "ns-eval": "nerfstudio.scripts.eval",
+               "dualdiff3d-train": "dualdiff3d_ns.train"}
+"""The console scripts the harness drives and the modules they run (their ``__main__`` is the script's entry point)."""
+
+
+def tool(name: str) -> List[str]:
+    """The command of a console script, as ``python -m`` of its module with this interpreter: the same code as the
+    script, found without PATH (the GPU machine's --target install, an install older than a script)."""
+    return [sys.executable, "-m", CLI_MODULES[name]]
+
+
+# ----------------------------------------------------------------------------------------------- dotted config fields
+_MISSING = object()
+
+
+def get_field(config: Any, dotted: str, default: Any = _MISSING) -> Any:
+    """The value of a dotted field (dataclass attributes and dict keys, e.g. optimizers.means.scheduler.max_steps)."""
+    node = config
+    for part in dotted.split("."):
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif dataclasses.is_dataclass(node) and part in {f.name for f in dataclasses.fields(node)}:
+            node = getattr(node, part)
+        else:
+            if default is not _MISSING:
+                return default
+            raise BenchmarkError(f"{dotted!r}: {type(node).__name__} has no field {part!r}")
+    return node
+
+
+def has_field(config: Any, dotted: str) -> bool:
+    absent = object()
+    return get_field(config, dotted, default=absent) is not absent
+
+
+def flag_tokens(overrides: Mapping[str, Any]) -> Tuple[List[str], List[str]]:
+    """ns-train flags of dotted overrides: (trainer flags, flags of the dataparser subcommand)."""
+    top: List[str] = []
+    dataparser: List[str] = []
+    for dotted, value in overrides.items():
+        if dotted.startswith(DATAPARSER + "."):
+            target, name = dataparser, dotted[len(DATAPARSER) + 1 :]
+        else:
+            target, name = top, dotted
+        values = value if isinstance(value, (list, tuple)) else [value]
+        # nerfstudio's CLI (FlagConversionOff) takes booleans and None as values: --x True, --y None.
+        target += [f"--{name}", *(str(v) for v in values)]
+    return top, dataparser
+
+
+# --------------------------------------------------------------------------------------------------------- schedule
+PAPER_ITERATIONS = 60_000
+PAPER_REFINE_EVERY = 2_000
+PAPER_VALIDATE_EVERY = 500
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Training length shared by every method (paper §Implementation Details: 30k plain iterations, then 30k with a
+    refinement round every 2k and validation every 500). A shorter run keeps the paper's shape: half plain, the
+    same number of rounds (15) and of validations per round (4)."""
+
+    iterations: int = PAPER_ITERATIONS
+    """Total training iterations of every method (paper: 60k)."""
+    plain_iterations: Optional[int] = None
+    """Iterations before the first refinement round; also where the position learning rate has decayed and
+    densification has stopped at the latest. None: iterations / 2 (paper: 30k)."""
+    refine_every: Optional[int] = None
+    """Iterations between refinement rounds. None: the RRO phase split into the paper's 15 rounds (60k: 2k)."""
+    validate_every: Optional[int] = None
+    """Iterations between rollback validations. None: a quarter of refine_every (paper: 500 = 2k / 4)."""
+
+    def resolved(self) -> Dict[str, int]:
+        n = self.iterations
+        if n < 1:
+            raise BenchmarkError(f"--iters must be >= 1, got {n}")
+        plain = self.plain_iterations if self.plain_iterations is not None else n // 2
+        # Rounded up, so the rounds fit: (n - plain) / every rounds, the paper's 15 when not given.
+        paper_rounds = (PAPER_ITERATIONS - PAPER_ITERATIONS // 2) // PAPER_REFINE_EVERY
+        every = self.refine_every if self.refine_every is not None else max(1, math.ceil((n - plain) / paper_rounds))
+        per_round = PAPER_REFINE_EVERY // PAPER_VALIDATE_EVERY
+        validate = self.validate_every if self.validate_every is not None else max(1, every // per_round)
+        if not 0 <= plain <= n or every < 1 or validate < 1:
+            raise BenchmarkError(
+                f"schedule: need 0 <= plain iterations ({plain}) <= iterations ({n}), refine-every ({every}) >= 1 and "
+                f"validate-every ({validate}) >= 1"
+            )
+        rounds = 0 if plain >= n else (n - plain + every - 1) // every
+        return {"iterations": n, "plain_iterations": plain, "refine_every": every, "validate_every": validate,
+                "rounds": rounds}
+
+    def overrides(self, config: Any) -> Dict[str, Any]:
+        """The fields of `config` (a TrainerConfig) this schedule sets; RRO fields only where the method has RRO."""
+        s = self.resolved()
+        out: Dict[str, Any] = {
+            "max_num_iterations": s["iterations"],
+            # ns-eval evaluates the test views afterwards; nerfstudio's periodic full eval (of the val views) would
+            # only add the same cost to every method.
+            "steps_per_eval_all_images": 0,
+        }
+        for group in ("means", "camera_opt"):
+            if get_field(config, f"optimizers.{group}.scheduler", None) is not None:
+                out[f"optimizers.{group}.scheduler.max_steps"] = s["plain_iterations"]
+        stop_split = get_field(config, "pipeline.model.stop_split_at", None)
+        if stop_split is not None:
+            out["pipeline.model.stop_split_at"] = min(int(stop_split), s["plain_iterations"])
+        if has_field(config, RRO):
+            out[f"{RRO}.refine_start"] = s["plain_iterations"]
+            out[f"{RRO}.refine_every"] = s["refine_every"]
+            out[f"{RRO}.validate_every"] = s["validate_every"]
+            out[f"{RRO}.refine_stop"] = None  # the trainer's last iteration
+        return out
+
+
+# ----------------------------------------------------------------------------------------------------------- scenes
+def is_llff_scene(path: Path) -> bool:
+    return (path / "poses_bounds.npy").is_file()
+
+
+def find_scenes(
+    data_root: Optional[Path], extra: Sequence[Path] = (), names: Optional[Sequence[str]] = None
+) -> List[Path]:
+    """Every LLFF scene (a folder with poses_bounds.npy) under `data_root` (or the root itself), plus `extra`;
+    `names` keeps only scenes of those folder names."""
+    scenes: List[Path] = []
+    if data_root is not None:
+        if not data_root.is_dir():
+            raise BenchmarkError(f"--data-root {data_root}: not a directory")
+        found = [data_root] if is_llff_scene(data_root) else sorted(p for p in data_root.iterdir() if is_llff_scene(p))
+        scenes += found
+    for path in extra:
+        if not is_llff_scene(path):
+            raise BenchmarkError(f"--scene {path}: not an LLFF scene (no poses_bounds.npy)")
+        scenes.append(path)
+    unique: Dict[str, Path] = {}
+    for scene in scenes:
+        if scene.name in unique and unique[scene.name].resolve() != scene.resolve():
+            raise BenchmarkError(f"two scenes are named {scene.name!r}: {unique[scene.name]} and {scene}")
+        unique[scene.name] = scene
+    if names:
+        missing = sorted(set(names) - set(unique))
+        if missing:
+            raise BenchmarkError(f"--scene-names {missing}: not among the scenes found ({sorted(unique)})")
+        unique = {n: p for n, p in unique.items() if n in names}
+    if not unique:
+        raise BenchmarkError(f"no LLFF scene (folder with poses_bounds.npy) under {data_root} and no --scene given")
+    return list(unique.values())
+
+
+# ---------------------------------------------------------------------------------------------------------- records
+RECORD_FIELDS: Dict[str, Tuple[type, ...]] = {
+    "schema": (int,),
+    "run_id": (str,),
+    "status": (str,),
+    "scene": (str,),
+    "views": (int,),
+    "method": (str,),
+    "label": (str,),
+    "seed": (int,),
+    "iterations": (int,),
+    "schedule": (dict,),
+    "overrides": (dict,),
+    "config_hash": (str,),
+    "git_commit": (str,),
+    "card": (str,),
+    "finished_at": (str,),
+}
+"""Fields of every JSON line (error lines too) and their types."""
+OK_FIELDS: Dict[str, Tuple[type, ...]] = {
+    "metrics": (dict,),
+    "split": (dict,),
+    "wall_s": (int, float),
+    "train_s": (int, float, type(None)),
+    "step_ms": (int, float, type(None)),
+    "segments": (int,),
+    "peak_gpu_mb": (int, float, type(None)),
+    "refine_s": (int, float, type(None)),
+    "refine_rounds": (int, type(None)),
+    "rollbacks": (int, type(None)),
+    "images": (dict,),
+}
+"""Further fields of a finished run."""
+METRIC_FIELDS = ("psnr", "ssim", "lpips")
+IMAGE_KEYS = ("render", "gt", "cdw_mask", "pseudo_view")
+
+
+def validate_record(record: Mapping[str, Any], where: str = "record") -> None:
+    """Raise BenchmarkError naming the first missing or mistyped field of a JSON line."""
+    fields = dict(RECORD_FIELDS)
+    if record.get("status") == "ok":
+        fields.update(OK_FIELDS)
+    for name, types in fields.items():
+        if name not in record:
+            raise BenchmarkError(f"{where}: missing field {name!r}")
+        value = record[name]
+        if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
+            expected = "/".join(t.__name__ for t in types)
+            raise BenchmarkError(f"{where}: field {name!r} is {type(value).__name__}, expected {expected}")
+    if record["schema"] != SCHEMA_VERSION:
+        raise BenchmarkError(f"{where}: schema {record['schema']}, this code reads {SCHEMA_VERSION}")
+    if record["status"] not in ("ok", "error"):
+        raise BenchmarkError(f"{where}: status must be 'ok' or 'error', got {record['status']!r}")
+    if record["status"] == "ok":
+        for name in METRIC_FIELDS:
+            value = record["metrics"].get(name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise BenchmarkError(f"{where}: metrics.{name} missing or not a number")
+        for key in IMAGE_KEYS:
+            if key not in record["images"]:
+                raise BenchmarkError(f"{where}: images.{key} missing (null when there is none)")
+        for split in ("train", "test"):
+            if not isinstance(record["split"].get(split), list):
+                raise BenchmarkError(f"{where}: split.{split} missing")
+
+
+def read_records(path: Path) -> List[Dict[str, Any]]:
+    """Every JSON line of a results file, validated (clear error naming file:line)."""
+    records = []
+    if not path.exists():
+        return records
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise BenchmarkError(f"{path}:{number}: not JSON ({err.msg})") from None
+        validate_record(record, where=f"{path}:{number}")
+        records.append(record)
+    return records
+
+
+def append_record(path: Path, record: Mapping[str, Any]) -> None:
+    validate_record(record, where="new record")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(record, sort_keys=True) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+# ------------------------------------------------------------------------------------------------------ environment
+def _git(repo: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=60)
+
+
+def git_commit(repo: Path = REPO) -> Tuple[str, Optional[bool]]:
+    """(commit hash, working tree has uncommitted changes to tracked files) or ("unknown", None) outside a checkout."""
+    try:
+        top = _git(repo, "rev-parse", "--show-toplevel")
+        if top.returncode != 0 or Path(top.stdout.strip()).resolve() != repo.resolve():
+            return "unknown", None
+        head, dirty = _git(repo, "rev-parse", "HEAD"), _git(repo, "status", "--porcelain", "--untracked-files=no")
+        if head.returncode != 0:
+            return "unknown", None
+        return head.stdout.strip(), bool(dirty.stdout.strip()) if dirty.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return "unknown", None
+
+
+def card_name() -> str:
+    try:
+        import torch
+
+        return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
+    except Exception:  # noqa: BLE001 - the card name is informative only; a broken driver must not stop the runs
+        return "unknown"
+
+
+def child_env() -> Dict[str, str]:
+    env = os.environ.copy()
+    env.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # torch >= 2.6 refuses nerfstudio checkpoints otherwise
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+# ------------------------------------------------------------------------------------------------------------- runs
+@dataclass(frozen=True)
+class Run:
+    """One cell of the matrix."""
+
+    scene: Path
+    views: int
+    method: str
+    seed: int
+
+    @property
+    def scene_name(self) -> str:
+        return self.scene.name
+
+    @property
+    def run_id(self) -> str:
+        return f"{self.scene_name}-{self.views}v-{self.method}-s{self.seed}"
+
+
+@dataclass
+class Settings:
+    """What every run of one harness invocation shares."""
+
+    out: Path
+    """JSON-lines results file; images go to <out dir>/<out stem>-images/."""
+    runs_dir: Path = DEFAULT_RUNS_DIR
+    """nerfstudio output dir of the runs (checkpoints, tensorboard events, ns-eval output)."""
+    schedule: Schedule = field(default_factory=Schedule)
+    common: Dict[str, Any] = field(default_factory=dict)
+    """--set overrides, applied to every method that has the field."""
+    refiner_weights: Optional[str] = None
+    """rro.refiner_weights of every RRO method."""
+    downscale_factor: Optional[int] = None
+    """LLFF images_N of every run; None: the dataparser's default (8: the 504x378 the papers report on)."""
+    grid_view: int = 0
+    """Which test view (position in the test split) is saved as a PNG for the report's grid."""
+    image_width: int = 256
+    """Width of the saved PNGs (px); keeps the images of a whole matrix small enough to bring back."""
+    deadline: Optional[float] = None
+    """time.time() after which no training starts or continues (interrupted runs resume next time)."""
+    git_commit: Optional[str] = None
+    """Recorded commit; None: git rev-parse HEAD of this checkout ("unknown" outside one)."""
+    dry_run: bool = False
+
+    @property
+    def images_dir(self) -> Path:
+        return self.out.parent / f"{self.out.stem}-images"
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.runs_dir / "logs"
+
+
+@dataclass
+class PlannedRun:
+    """A run with everything its command line needs."""
+
+    run: Run
+    method: BenchmarkMethod
+    overrides: Dict[str, Any]
+    """Every dotted field the harness sets (method, schedule, views, seed, --set), in the order applied."""
+    config_hash: str
+
+    @property
+    def stamp(self) -> str:
+        return f"{self.run.views}v-s{self.run.seed}-{self.config_hash}"
+
+
+def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> PlannedRun:
+    method = resolve_method(run.method)
+    if run.method not in config_cache:
+        config_cache[run.method] = base_config(method)
+    config = config_cache[run.method]
+    has_rro = has_field(config, RRO)
+    overrides: Dict[str, Any] = dict(method.overrides)
+    overrides.update(settings.schedule.overrides(config))
+    overrides[f"{DATAPARSER}.split.num_train_views"] = run.views
+    overrides["machine.seed"] = run.seed
+    if has_rro:
+        overrides[f"{RRO}.seed"] = run.seed
+        if settings.refiner_weights is not None:
+            overrides[f"{RRO}.refiner_weights"] = settings.refiner_weights
+    if settings.downscale_factor is not None:
+        overrides[f"{DATAPARSER}.downscale_factor"] = settings.downscale_factor
+    for dotted, value in settings.common.items():
+        if has_field(config, dotted):
+            overrides[dotted] = value
+    for dotted in overrides:
+        if not has_field(config, dotted):
+            hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
+            raise BenchmarkError(f"method {run.method!r} ({method.base}): no field {dotted!r}{hint}")
+    identity = {"base": Path(method.base).name, "scene": run.scene_name, "overrides": overrides}
+    digest = hashlib.sha1(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return PlannedRun(run, method, overrides, digest)
+
+
+def check_common_overrides(common: Mapping[str, Any], configs: Mapping[str, Any]) -> None:
+    """A --set field must exist in at least one method (a typo would otherwise silently do nothing)."""
+    for dotted in common:
+        if not any(has_field(c, dotted) for c in configs.values()):
+            raise BenchmarkError(f"--set {dotted}: no method of this matrix has that field ({', '.join(configs)})")
+
+
+def run_dir_of(planned: PlannedRun, settings: Settings) -> Path:
+    # ns-train writes to output_dir / experiment_name / method_name / timestamp.
+    return settings.runs_dir / planned.run.scene_name / planned.run.method / planned.stamp
+
+
+def train_command(planned: PlannedRun, settings: Settings, resume_from: Optional[int] = None) -> List[str]:
+    """The ns-train / dualdiff3d-train command of a run; resume_from: continue after that checkpoint step."""
+    run = planned.run
+    overrides = dict(planned.overrides)
+    extra: List[str] = []
+    if resume_from is not None:
+        # nerfstudio trains max_num_iterations MORE steps after the loaded one: ask for what is left.
+        overrides["max_num_iterations"] = settings.schedule.resolved()["iterations"] - (resume_from + 1)
+        extra = ["--load_dir", str(run_dir_of(planned, settings) / "nerfstudio_models")]
+    top, dataparser = flag_tokens(overrides)
+    return [
+        *launcher(planned.method),
+        "--data", str(run.scene),
+        "--output_dir", str(settings.runs_dir),
+        "--experiment_name", run.scene_name,
+        "--method_name", run.method,
+        "--timestamp", planned.stamp,
+        "--vis", "tensorboard",
+        *top, *extra,
+        DATAPARSER_COMMAND, *dataparser,
+    ]
+
+
+def checkpoint_steps(run_dir: Path) -> List[int]:
+    steps = []
+    for ckpt in (run_dir / "nerfstudio_models").glob("step-*.ckpt"):
+        match = re.fullmatch(r"step-(\d+)\.ckpt", ckpt.name)
+        if match:
+            steps.append(int(match.group(1)))
+    return sorted(steps)
+
+
+def _loadable(ckpt: Path) -> bool:
+    """A checkpoint written completely (a command killed mid-save leaves a truncated file)."""
+    try:
+        import torch
+
+        torch.load(ckpt, map_location="cpu", weights_only=False)
+        return True
+    except Exception:  # noqa: BLE001 - any failure to read it means it cannot be resumed from
+        return False
+
+
+SEGMENTS_FILE = "benchmark_segments.json"
+"""Per run dir: the ns-train processes that trained it (seconds, start step, interrupted)."""
+
+
+def _segments(run_dir: Path) -> List[Dict[str, Any]]:
+    path = run_dir / SEGMENTS_FILE
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def _run_process(cmd: List[str], log_path: Path, deadline: Optional[float]) -> Tuple[int, float, bool]:
+    """Run a command into a log file; at the deadline interrupt it (SIGINT, then SIGTERM, then SIGKILL).
+    Returns (exit code, seconds, interrupted)."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    interrupted = False
+    with open(log_path, "a", encoding="utf-8") as log:
+        log.write(f"\n$ {' '.join(cmd)}\n")
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env())
+        try:
+            while True:
+                timeout = None if deadline is None else max(0.0, deadline - time.time())
+                try:
+                    proc.wait(timeout=timeout)
+                    break
+                except subprocess.TimeoutExpired:
+                    interrupted = True
+                    for sig, grace in ((signal.SIGINT, 90), (signal.SIGTERM, 30), (signal.SIGKILL, 30)):
+                        proc.send_signal(sig)
+                        try:
+                            proc.wait(timeout=grace)
+                            break
+                        except subprocess.TimeoutExpired:
+                            continue
+                    break
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+    return proc.returncode, time.time() - start, interrupted
+
+
+def _tail(path: Path, lines: int = 25) -> str:
+    try:
+        return "\n".join(path.read_text(encoding="utf-8", errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+class Deadline(Exception):
+    """The harness's time is up; the current run resumes next time."""
+
+
+EVAL_GRACE_S = 90.0
+"""A training that finished by the deadline is still evaluated up to this long after it (ns-eval takes well under a
+minute on a GPU), so set --deadline-minutes about 3 minutes below the command's time limit."""
+
+
+def training_state(run_dir: Path, last: int) -> Tuple[str, Optional[int]]:
+    """("done", None) when the run dir holds the checkpoint of the last iteration, ("resume", step) when it holds an
+    earlier readable one (truncated checkpoints of a killed command are deleted), else ("fresh", None)."""
+    steps = checkpoint_steps(run_dir)
+    while steps and steps[-1] != last and not _loadable(run_dir / "nerfstudio_models" / f"step-{steps[-1]:09d}.ckpt"):
+        (run_dir / "nerfstudio_models" / f"step-{steps[-1]:09d}.ckpt").unlink()
+        steps = steps[:-1]
+    if steps and steps[-1] == last and (run_dir / "config.yml").is_file():
+        return "done", None
+    if steps and steps[-1] < last:
+        return "resume", steps[-1]
+    return "fresh", None
+
+
+def train(planned: PlannedRun, settings: Settings) -> Path:
+    """Train a run to its last iteration (fresh, resumed from a checkpoint, or not at all if already done)."""
+    run_dir = run_dir_of(planned, settings)
+    last = settings.schedule.resolved()["iterations"] - 1
+    state, resume = training_state(run_dir, last)
+    if state == "done":
+        return run_dir
+    if settings.deadline is not None and time.time() >= settings.deadline:
+        raise Deadline()
+    if state == "fresh" and run_dir.exists():
+        shutil.rmtree(run_dir)  # a start that left no checkpoint: begin again
+    cmd = train_command(planned, settings, resume_from=resume)
+    log = settings.logs_dir / f"{planned.run.run_id}-{planned.config_hash}.train.log"
+    rc, seconds, interrupted = _run_process(cmd, log, settings.deadline)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    segments = _segments(run_dir) + [{"seconds": round(seconds, 2), "start_step": 0 if resume is None else resume + 1,
+                                      "interrupted": interrupted, "exit_code": rc}]
+    (run_dir / SEGMENTS_FILE).write_text(json.dumps(segments, indent=1))
+    if interrupted:
+        raise Deadline()
+    steps = checkpoint_steps(run_dir)
+    if rc != 0 or not steps or steps[-1] != last:
+        reached = steps[-1] if steps else None
+        raise RuntimeError(f"training exited {rc} at checkpoint {reached} of {last}; log {log}:\n{_tail(log)}")
+    return run_dir
+
+
+def evaluate(planned: PlannedRun, run_dir: Path, settings: Settings) -> Dict[str, Any]:
+    """ns-eval on the test views, with their renders (for the image grid)."""
+    renders = run_dir / "eval_renders"
+    shutil.rmtree(renders, ignore_errors=True)
+    cmd = [*tool("ns-eval"), "--load-config", str(run_dir / "config.yml"), "--output-path", str(run_dir / "eval.json"),
+           "--render-output-path", str(renders)]
+    log = settings.logs_dir / f"{planned.run.run_id}-{planned.config_hash}.eval.log"
+    rc, _, _ = _run_process(cmd, log, None)
+    if rc != 0 or not (run_dir / "eval.json").is_file():
+        raise RuntimeError(f"ns-eval exited {rc}; log {log}:\n{_tail(log)}")
+    return json.loads((run_dir / "eval.json").read_text())["results"]
+
+
+# ------------------------------------------------------------------------------------------------ what a run leaves
+def _save_png(image, path: Path, width: int) -> None:
+    from PIL import Image
+
+    if image.width > width:
+        image = image.resize((width, max(1, round(image.height * width / image.width))), Image.LANCZOS)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image.save(path, optimize=True)
+
+
+def save_test_view(run_dir: Path, view: int, images_dir: Path, render_name: str, gt_name: str, width: int) -> None:
+    """Split ns-eval's render of test view `view` (splatfacto writes [ground truth | prediction] side by side)."""
+    from PIL import Image
+
+    path = run_dir / "eval_renders" / f"eval_img_{view:04d}.png"
+    if not path.is_file():
+        found = sorted(p.name for p in (run_dir / "eval_renders").glob("*.png"))
+        raise RuntimeError(f"{path}: no such ns-eval render (found {found[:4]}...); --grid-view {view} too large?")
+    with Image.open(path) as combined:
+        combined = combined.convert("RGB")
+        half = combined.width // 2
+        if combined.width % 2:
+            raise RuntimeError(f"{path}: width {combined.width} is not [ground truth | prediction]")
+        _save_png(combined.crop((0, 0, half, combined.height)), images_dir / gt_name, width)
+        _save_png(combined.crop((half, 0, combined.width, combined.height)), images_dir / render_name, width)
+
+
+def read_events(run_dir: Path) -> Dict[str, Any]:
+    """From the run's tensorboard events (every segment): peak GPU memory, nerfstudio's train time, and the latest
+    CDW mask M / refined image of the lowest-numbered logged pseudo-view."""
+    out: Dict[str, Any] = dict.fromkeys(("peak_gpu_mb", "train_s", "cdw_mask", "pseudo_view", "cdw_step"))
+    files = sorted(run_dir.glob("events.out.tfevents.*"))
+    if not files:
+        return out
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train_total: List[float] = []
+    masks: Dict[Tuple[int, int], bytes] = {}
+    refined: Dict[Tuple[int, int], bytes] = {}
+    for events in files:
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0, "images": 0})
+        acc.Reload()
+        tags = acc.Tags()
+        for tag in tags.get("scalars", []):
+            values = [e.value for e in acc.Scalars(tag)]
+            if "GPU Memory" in tag and values:
+                out["peak_gpu_mb"] = max(values + ([out["peak_gpu_mb"]] if out["peak_gpu_mb"] is not None else []))
+            if tag == "Train Total (time)" and values:
+                train_total.append(values[-1])
+        for tag in tags.get("images", []):
+            match = re.fullmatch(r"RRO/view_(\d+)/(M|refined)", tag)
+            if match:
+                store = masks if match.group(2) == "M" else refined
+                for event in acc.Images(tag):
+                    store[(int(match.group(1)), event.step)] = event.encoded_image_string
+    out["train_s"] = sum(train_total) if train_total else None
+    if masks:
+        view = min(v for v, _ in masks)
+        step = max(s for v, s in masks if v == view)
+        out["cdw_mask"], out["pseudo_view"], out["cdw_step"] = masks[(view, step)], refined.get((view, step)), step
+    return out
+
+
+def read_rro_summary(run_dir: Path) -> Dict[str, Any]:
+    """Round count, rollbacks and the seconds spent inside refinement rounds, from the loop's rro_summary.json."""
+    path = run_dir / "rro_summary.json"
+    if not path.is_file():
+        return dict.fromkeys(("refine_s", "refine_rounds", "rollbacks", "accepted_views", "refiner_mode", "refiner_weights"))
+    summary = json.loads(path.read_text())
+    history = summary.get("history", [])
+    return {
+        "refine_s": round(sum(float(h.get("seconds", 0.0)) for h in history), 3),
+        "refine_rounds": int(summary.get("rounds", len(history))),
+        "rollbacks": int(summary.get("rollbacks", 0)),
+        "accepted_views": int(summary.get("accepted_views", 0)),
+        "refiner_mode": summary.get("refiner_mode"),
+        # None: the package's default weights (a tiny random-weight refiner until real DualDiff weights ship).
+        "refiner_weights": summary.get("refiner_weights") or "default",
+    }
+
+
+def _png_from_bytes(data: bytes, path: Path, width: int) -> None:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as image:
+        _save_png(image.convert("RGB"), path, width)
+
+
+def collect(
+    planned: PlannedRun, run_dir: Path, metrics: Dict[str, Any], settings: Settings, env: Dict[str, Any]
+) -> Dict[str, Any]:
+    """The JSON line of a finished, evaluated run; saves its PNGs into settings.images_dir."""
+    run = planned.run
+    split_record = json.loads((run_dir / "sparse_split.json").read_text())
+    indices = split_record.get("indices", split_record)  # the split's image indices, nested or at the top level
+    split = {k: list(indices[k]) for k in ("train", "val", "test") if k in indices}
+    test_image = split["test"][settings.grid_view] if settings.grid_view < len(split["test"]) else None
+    images: Dict[str, Optional[str]] = {k: None for k in IMAGE_KEYS}
+    rel = lambda name: f"{settings.images_dir.name}/{name}"  # noqa: E731 - relative to the results file
+    render_name = f"{run.run_id}-{planned.config_hash}.png"
+    gt_name = f"{run.scene_name}-test{test_image}-gt.png"
+    save_test_view(run_dir, settings.grid_view, settings.images_dir, render_name, gt_name, settings.image_width)
+    images["render"], images["gt"] = rel(render_name), rel(gt_name)
+    events = read_events(run_dir)
+    for key in ("cdw_mask", "pseudo_view"):
+        if events[key] is not None:
+            name = f"{run.run_id}-{planned.config_hash}-{key.replace('_', '-')}.png"
+            _png_from_bytes(events[key], settings.images_dir / name, settings.image_width)
+            images[key] = rel(name)
+    segments = _segments(run_dir)
+    schedule = settings.schedule.resolved()
+    peak = events["peak_gpu_mb"]
+    train_s = events["train_s"] if len(segments) <= 1 or not any(s["interrupted"] for s in segments) else None
+    record: Dict[str, Any] = {
+        "schema": SCHEMA_VERSION,
+        "run_id": run.run_id,
+        "status": "ok",
+        "scene": run.scene_name,
+        "data": str(run.scene),
+        "views": run.views,
+        "method": run.method,
+        "label": planned.method.label,
+        "base": planned.method.base,
+        "seed": run.seed,
+        "iterations": schedule["iterations"],
+        "schedule": schedule,
+        "overrides": planned.overrides,
+        "config_hash": planned.config_hash,
+        "split": split,
+        "grid_test_image": test_image,
+        "metrics": {
+            **{k: metrics[k] for k in METRIC_FIELDS},
+            **{f"{k}_std": metrics.get(f"{k}_std") for k in METRIC_FIELDS},
+            "num_test_views": len(split["test"]),
+            "fps": metrics.get("fps"),
+        },
+        "wall_s": round(sum(s["seconds"] for s in segments), 2),
+        "segments": len(segments),
+        "train_s": None if train_s is None else round(train_s, 2),
+        "step_ms": None if train_s is None else round(1000 * train_s / schedule["iterations"], 3),
+        # nerfstudio logs the scalar on a CPU too (as 0): only a CUDA card has a peak.
+        "peak_gpu_mb": None if peak is None or env["card"] == "cpu" else round(peak, 1),
+        **read_rro_summary(run_dir),
+        "cdw_step": events["cdw_step"],
+        "images": images,
+        **env,
+        "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    return record
+
+
+def error_record(planned: PlannedRun, settings: Settings, env: Dict[str, Any], message: str) -> Dict[str, Any]:
+    run = planned.run
+    return {
+        "schema": SCHEMA_VERSION, "run_id": run.run_id, "status": "error", "scene": run.scene_name,
+        "data": str(run.scene), "views": run.views, "method": run.method, "label": planned.method.label,
+        "base": planned.method.base, "seed": run.seed, "iterations": settings.schedule.resolved()["iterations"],
+        "schedule": settings.schedule.resolved(), "overrides": planned.overrides, "config_hash": planned.config_hash,
+        "error": message[-4000:], **env,
+        "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+# ----------------------------------------------------------------------------------------------------------- matrix
+def matrix(scenes: Sequence[Path], views: Sequence[int], methods: Sequence[str], seeds: Sequence[int]) -> List[Run]:
+    """Scene, then views, then seed, then method: every method of a (scene, views, seed) finishes close together."""
+    return [Run(scene, v, m, s) for scene in scenes for v in views for s in seeds for m in methods]
+
+
+def pending(planned: Sequence[PlannedRun], records: Iterable[Mapping[str, Any]]) -> List[PlannedRun]:
+    """The planned runs without a finished line of the same settings (failed lines do not count)."""
+    done = {(r["run_id"], r["config_hash"]) for r in records if r["status"] == "ok"}
+    return [p for p in planned if (p.run.run_id, p.config_hash) not in done]
+
+
+def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, Any]], int, bool]:
+    """Train, evaluate and record every run not yet in settings.out. Returns (new records, errors, out of time)."""
+    previous = read_records(settings.out)
+    configs: Dict[str, Any] = {}
+    planned = [plan_run(r, settings, configs) for r in runs]
+    check_common_overrides(settings.common, configs)
+    commit, dirty = (settings.git_commit, None) if settings.git_commit else git_commit()
+    env = {"git_commit": commit, "git_dirty": dirty, "card": card_name(), "host": platform.node(),
+           "python": platform.python_version()}
+    todo = pending(planned, previous)
+    print(f"[sparse-view] {len(planned)} runs, {len(planned) - len(todo)} already in {settings.out}, "
+          f"{len(todo)} to do; schedule {settings.schedule.resolved()}; card {env['card']}; commit {commit}", flush=True)
+    new: List[Dict[str, Any]] = []
+    errors = 0
+    for i, p in enumerate(todo, start=1):
+        head = f"[sparse-view] {i}/{len(todo)} {p.run.run_id} ({p.config_hash})"
+        if settings.dry_run:
+            print(f"{head}\n  $ {' '.join(train_command(p, settings))}", flush=True)
+            continue
+        try:
+            print(f"{head}: training", flush=True)
+            run_dir = train(p, settings)
+            if settings.deadline is not None and time.time() >= settings.deadline + EVAL_GRACE_S:
+                raise Deadline()
+            print(f"{head}: evaluating", flush=True)
+            metrics = evaluate(p, run_dir, settings)
+            record = collect(p, run_dir, metrics, settings, env)
+            print(f"{head}: PSNR {record['metrics']['psnr']:.2f} SSIM {record['metrics']['ssim']:.3f} LPIPS "
+                  f"{record['metrics']['lpips']:.3f}, wall {record['wall_s']:.0f} s", flush=True)
+        except Deadline:
+            print(f"{head}: out of time (--deadline-minutes); resumes from its last checkpoint next time", flush=True)
+            return new, errors, True
+        except (RuntimeError, OSError, KeyError, ValueError) as err:
+            errors += 1
+            record = error_record(p, settings, env, f"{type(err).__name__}: {err}")
+            print(f"{head}: FAILED: {record['error'][-1500:]}", flush=True)
+        append_record(settings.out, record)
+        new.append(record)
+    return new, errors, False
+
+
+def bundle(out: Path, tar_path: Path) -> Path:
+    """One tar with the results file and its images (what comes back from the GPU machine)."""
+    tar_path.parent.mkdir(parents=True, exist_ok=True)
+    images = out.parent / f"{out.stem}-images"
+    with tarfile.open(tar_path, "w") as tar:
+        if out.exists():
+            tar.add(out, arcname=out.name)
+        if images.is_dir():
+            for png in sorted(images.glob("*.png")):
+                tar.add(png, arcname=f"{images.name}/{png.name}")
+    size = tar_path.stat().st_size
+    if size > 15 * 2**20:
+        print(f"[sparse-view] warning: {tar_path} is {size / 2**20:.1f} MiB (the GPU channel takes 16 MiB a file): "
+              "lower --image-width", flush=True)
+    return tar_path
+
+
+# -------------------------------------------------------------------------------------------------------------- CLI
+def _parse_set(items: Sequence[str]) -> Dict[str, Any]:
+    import yaml
+
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise BenchmarkError(f"--set {item!r}: expected KEY=VALUE (e.g. {RRO}.refine_batch_size=2)")
+        key, value = item.split("=", 1)
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dualdiff3d-sparse-view", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add = parser.add_argument
+    add("--out", type=Path, required=True, help="JSON-lines results file (appended; finished runs are skipped)")
+    add("--data-root", type=Path, default=None, help=f"folder of LLFF scenes (default {DEFAULT_DATA_ROOT} if present)")
+    add("--scene", type=Path, action="append", default=[], help="an extra LLFF scene folder (repeatable)")
+    add("--scene-names", nargs="+", default=None, help="keep only these scenes (folder names)")
+    add("--views", type=int, nargs="+", default=None, help=f"training view counts (default {list(PAPER_VIEWS)})")
+    add("--methods", nargs="+", default=None,
+        help=f"benchmark methods ({', '.join(METHODS)}) or preset names (default: {' '.join(MAIN_METHODS)})")
+    add("--seeds", type=int, nargs="+", default=[0])
+    add("--ablation", action="store_true",
+        help=f"the paper's ablation: {ABLATION_VIEWS} views, presets {ABLATION[0].preset} ... {ABLATION[-1].preset}")
+    add("--iters", type=int, default=PAPER_ITERATIONS, help="training iterations of every method (paper: 60000)")
+    add("--plain-iters", type=int, default=None, help="iterations before the first round (default iters/2)")
+    add("--refine-every", type=int, default=None, help="iterations between rounds (default: 15 rounds, 2000 at 60k)")
+    add("--validate-every", type=int, default=None, help="iterations between validations (default refine-every/4)")
+    add("--refiner-weights", default=None, help="rro.refiner_weights of the RRO methods")
+    add("--downscale-factor", type=int, default=None, help="LLFF images_N (default: the dataparser's, 8)")
+    add("--set", dest="common", action="append", default=[], metavar="KEY=VALUE",
+        help="a dotted config field (YAML value) for every method that has it, e.g. pipeline.model.num_random=5000")
+    add("--runs-dir", type=Path, default=DEFAULT_RUNS_DIR, help="nerfstudio output dir of the runs")
+    add("--grid-view", type=int, default=0, help="test view (position in the test split) saved for the grid")
+    add("--image-width", type=int, default=256, help="width of the saved PNGs")
+    add("--deadline-minutes", type=float, default=None,
+        help="stop training after this long (a running training is interrupted and resumes next time)")
+    add("--bundle", type=Path, default=None, help="also write the results file + images into this .tar")
+    add("--git-commit", default=None, help="commit to record (default: git rev-parse HEAD; 'unknown' outside a checkout)")
+    add("--dry-run", action="store_true", help="print the training commands and stop")
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    start = time.time()
+    args = build_parser().parse_args(argv)
+    try:
+        data_root = args.data_root
+        if data_root is None and DEFAULT_DATA_ROOT.is_dir():
+            data_root = DEFAULT_DATA_ROOT
+        scenes = find_scenes(data_root, args.scene, args.scene_names)
+        if args.ablation:
+            methods = args.methods or [v.preset for v in ABLATION]
+            views = args.views or [ABLATION_VIEWS]
+        else:
+            methods = args.methods or list(MAIN_METHODS)
+            views = args.views or list(PAPER_VIEWS)
+        settings = Settings(
+            out=args.out,
+            runs_dir=args.runs_dir,
+            schedule=Schedule(args.iters, args.plain_iters, args.refine_every, args.validate_every),
+            common=_parse_set(args.common),
+            refiner_weights=args.refiner_weights,
+            downscale_factor=args.downscale_factor,
+            grid_view=args.grid_view,
+            image_width=args.image_width,
+            deadline=None if args.deadline_minutes is None else start + 60 * args.deadline_minutes,
+            git_commit=args.git_commit,
+            dry_run=args.dry_run,
+        )
+        new, errors, out_of_time = run_matrix(matrix(scenes, views, methods, args.seeds), settings)
+    except BenchmarkError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.bundle is not None and not args.dry_run:
+        print(f"[sparse-view] bundle: {bundle(args.out, args.bundle)}", flush=True)
+    if new:
+        from .report import summary_table
+
+        print("\n" + summary_table(new))
+    if out_of_time:
+        print("[sparse-view] stopped at the deadline: run the same command again to continue", flush=True)
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

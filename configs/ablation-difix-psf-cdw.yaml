@@ -1,0 +1,8 @@
+# Paper ablation (d), LLFF 3 views: Difix-mode refiner, PSF on, CDW on; paper schedule.
+# benchmarks/sparse_view.py --ablation trains all eight ablation-* presets.
+method: dualdiff3d
+overrides:
+  pipeline.datamanager.dataparser.split.num_train_views: 3
+  pipeline.datamanager.rro.refiner_mode: difix
+  pipeline.datamanager.rro.psf.enabled: true
+  pipeline.datamanager.rro.cdw.enabled: true

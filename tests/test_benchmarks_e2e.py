@@ -1,0 +1,103 @@
+"""End to end on CPU: the sparse-view harness trains a tiny matrix (sample scene, 1 view count, plain 3DGS and
+DualDiff3D with one refinement round) through the real ns-train / ns-eval, writes schema-valid JSON lines with the
+cost columns and per-run images, skips finished runs when run again, and the report renders the table and the image
+grids from its bundle."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from benchmarks import sparse_view as sv
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ITERS = 40  # 20 plain, then one refinement round (validation every 10)
+# The sample scene at 80x60: full resolution with the torch rasterizer, densification early, few Gaussians.
+TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
+        "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
+        "--set", "pipeline.model.warmup_length=5", "--set", "pipeline.model.refine_every=5",
+        "--set", "pipeline.model.sh_degree_interval=10"]
+
+
+def run(cmd, timeout=900):
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    assert proc.returncode == 0, f"{' '.join(map(str, cmd))} failed ({proc.returncode}):\n{proc.stdout[-5000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory, lpips_weights_dir):
+    root = tmp_path_factory.mktemp("bench")
+    run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
+         "--num-views", "16"], timeout=300)
+    cmd = [sys.executable, "benchmarks/sparse_view.py", "--data-root", str(root / "scenes"), "--views", "4",
+           "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
+           "--validate-every", "10", *TINY, "--runs-dir", str(root / "runs"), "--out", str(root / "out" / "results.jsonl"),
+           "--bundle", str(root / "out" / "bundle.tar")]
+    first = run(cmd)
+    return {"root": root, "cmd": cmd, "stdout": first.stdout, "results": root / "out" / "results.jsonl"}
+
+
+def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
+    records = sv.read_records(bench["results"])  # validates every line
+    assert [(r["method"], r["status"]) for r in records] == [("dualdiff3d-plain", "ok"), ("dualdiff3d", "ok")], bench["stdout"][-3000:]
+    plain, full = records
+    for r in records:
+        assert r["scene"] == "sample" and r["views"] == 4 and r["seed"] == 0 and r["iterations"] == ITERS
+        assert all(math.isfinite(r["metrics"][k]) for k in ("psnr", "ssim", "lpips")) and r["metrics"]["psnr"] > 5
+        assert r["card"] == "cpu" and r["peak_gpu_mb"] is None and r["wall_s"] > 0 and r["segments"] == 1
+        assert r["git_commit"] == "unknown" or len(r["git_commit"]) == 40
+        assert len(r["split"]["train"]) == 4 and not set(r["split"]["train"]) & set(r["split"]["test"])
+    assert plain["split"] == full["split"]
+    shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(sv.RRO + ".")}  # noqa: E731
+    assert shared(plain) == shared(full)
+    # The refinement round happened and was timed; plain 3DGS has none.
+    assert full["refine_rounds"] == 1 and 0 < full["refine_s"] < full["wall_s"]
+    assert plain["refine_rounds"] is None and plain["refine_s"] is None
+
+
+def test_per_run_images_are_small_pngs(bench):
+    plain, full = sv.read_records(bench["results"])
+    base = bench["results"].parent
+    assert plain["images"]["cdw_mask"] is None
+    for key in ("render", "gt", "cdw_mask", "pseudo_view"):
+        with Image.open(base / full["images"][key]) as image:
+            assert image.size[0] <= 256 and image.size[1] > 0
+    with Image.open(base / plain["images"]["render"]) as a, Image.open(base / plain["images"]["gt"]) as b:
+        assert a.size == b.size == (80, 60)
+
+
+def test_finished_runs_are_skipped_when_run_again(bench):
+    again = run(bench["cmd"], timeout=300)
+    assert "2 already in" in again.stdout and "0 to do" in again.stdout
+    assert len(sv.read_records(bench["results"])) == 2
+
+
+def test_report_renders_table_and_grid_from_the_bundle(bench):
+    bundle = bench["results"].parent / "bundle.tar"
+    with tarfile.open(bundle) as tar:
+        names = tar.getnames()
+    assert "results.jsonl" in names and sum(n.endswith(".png") for n in names) == 5
+    out = bench["root"] / "docs" / "results.md"
+    run([sys.executable, "benchmarks/report.py", str(bundle), "--out", str(out)], timeout=300)
+    text = out.read_text()
+    table = text.split("## Main table")[1].split("##")[0]
+    assert "| 3DGS (ours) |" in table and "| DualDiff3D (ours) |" in table and "*16.34*" in table
+    plain, full = sv.read_records(bench["results"])
+    assert f"{full['metrics']['psnr']:.2f}" in table and f"{plain['metrics']['psnr']:.2f}" in table
+    with Image.open(out.parent / "results" / "grid-sample.png") as grid:
+        assert grid.width > 4 * 80
+    with Image.open(out.parent / "results" / "psnr_vs_views.png") as plot:
+        assert plot.width > 300
+    print(json.dumps({"wall_s": [plain["wall_s"], full["wall_s"]], "refine_s": full["refine_s"]}))

@@ -1,0 +1,127 @@
+"""The benchmark report (benchmarks/report.py): paper-style means ± std over seeds of scene means, compared on the
+runs every method finished, the paper's numbers beside ours marked as reported, the RRO overhead over plain 3DGS,
+and a markdown page with a PSNR plot and per-scene image grids, from result files or GPU bundles."""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from benchmarks import report
+from benchmarks import sparse_view as sv
+
+
+def _record(scene, views, method, seed, psnr, wall=100.0, refine=None, images=None, **kw):
+    record = {
+        "schema": sv.SCHEMA_VERSION, "run_id": f"{scene}-{views}v-{method}-s{seed}", "status": "ok", "scene": scene,
+        "views": views, "method": method, "label": sv.resolve_method(method).label, "seed": seed, "iterations": 1000,
+        "schedule": {}, "overrides": {}, "config_hash": "0000aaaa", "git_commit": "c" * 40, "card": "NVIDIA H100",
+        "finished_at": "2026-01-02T03:04:05+00:00", "split": {"train": [1, 4, 7], "test": [0, 8]},
+        "metrics": {"psnr": psnr, "ssim": psnr / 40, "lpips": 1 - psnr / 40}, "wall_s": wall, "train_s": wall - 5,
+        "step_ms": 1.0, "segments": 1, "peak_gpu_mb": 2048.0, "refine_s": refine, "refine_rounds": 15 if refine else None,
+        "rollbacks": 1 if refine else None, "images": images or {k: None for k in sv.IMAGE_KEYS},
+    }
+    record.update(kw)
+    sv.validate_record(record)
+    return record
+
+
+def test_cells_are_means_over_scenes_then_mean_and_std_over_seeds():
+    psnr = {("fern", 0): 14.0, ("fern", 1): 15.0, ("flower", 0): 16.0, ("flower", 1): 19.0}
+    records = [_record(s, 3, "dualdiff3d", seed, v) for (s, seed), v in psnr.items()]
+    cell = report.aggregate(records, ["dualdiff3d"], 3)["dualdiff3d"]
+    per_seed = [np.mean([psnr[("fern", k)], psnr[("flower", k)]]) for k in (0, 1)]
+    assert cell.mean["psnr"] == pytest.approx(np.mean(per_seed))
+    assert cell.std["psnr"] == pytest.approx(np.std(per_seed, ddof=1))
+    assert cell.scenes == ["fern", "flower"] and cell.seeds == [0, 1] and cell.comparable
+
+
+def test_methods_are_compared_on_the_runs_they_all_finished():
+    records = [_record("fern", 3, "dualdiff3d-plain", 0, 14.0), _record("flower", 3, "dualdiff3d-plain", 0, 20.0),
+               _record("fern", 3, "dualdiff3d", 0, 16.0)]
+    cells = report.aggregate(records, sv.MAIN_METHODS, 3)
+    assert cells["dualdiff3d-plain"].mean["psnr"] == 14.0 and cells["dualdiff3d-plain"].scenes == ["fern"]
+    assert report.aggregate(records, ["dualdiff3d-plain"], 3)["dualdiff3d-plain"].mean["psnr"] == 17.0
+
+
+def test_main_table_puts_the_papers_numbers_beside_ours_as_reported():
+    records = [_record("fern", 3, m, s, 14.0 + i + 0.5 * s) for i, m in enumerate(sv.MAIN_METHODS) for s in (0, 1)]
+    table = report.main_table(records)
+    rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines() if line.startswith("| ")}
+    assert rows["DualDiff3D (ours)"].split(" | ")[1] == f"16.25 ± {statistics.stdev([16.0, 16.5]):.2f}"
+    for paper, values in report.PAPER_LLFF.items():
+        row = rows[f"*{paper} (paper, reported)*"]
+        assert all(f"*{values[v][0]:.2f}*" in row for v in (3, 6, 9))
+    assert "16.34" in rows["*DualDiff3D (paper, reported)*"] and "14.11" in rows["*3DGS (paper, reported)*"]
+
+
+def test_cost_table_shows_the_rro_overhead_over_plain_3dgs():
+    records = [_record("fern", 3, "dualdiff3d-plain", 0, 14.0, wall=400.0),
+               _record("fern", 3, "dualdiff3d", 0, 16.0, wall=480.0, refine=60.0),
+               _record("fern", 3, "dualdiff3d-difix", 0, 15.0, wall=600.0, refine=100.0)]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in report.cost_table(records).splitlines()}
+    assert rows["DualDiff3D"][8] == "1.20× ✓"  # 480 / 400, within the 1.3x goal
+    assert rows["Difix-mode"][8] == "1.50×"
+    assert rows["DualDiff3D"][6] == "1m00s (12%)" and rows["DualDiff3D"][3] == "8m00s"
+    assert rows["*DualDiff3D (paper, reported)*"][3] == "*10m40s*"
+
+
+def test_ablation_table_only_with_ablation_runs():
+    main = [_record("fern", 3, "dualdiff3d", 0, 16.0)]
+    assert report.ablation_table(main) is None
+    records = main + [_record("fern", 3, v.preset, 0, 15.0 + 0.1 * i) for i, v in enumerate(sv.ABLATION)]
+    table = report.ablation_table(records)
+    d_ours = next(line for line in table.splitlines() if line.startswith("| (d) |"))
+    d_full = next(v for v in sv.ABLATION if v.variant == "d" and v.refiner == "dualdiff")
+    assert d_ours.split(" | ")[3] == f"{15.0 + 0.1 * sv.ABLATION.index(d_full):.2f}"
+    assert "*16.34*" in table and "*15.21*" in table
+
+
+def _png(path: Path, colour, size=(24, 18)) -> str:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.new("RGB", size, colour).save(path)
+    return f"{path.parent.name}/{path.name}"
+
+
+def test_report_renders_table_plot_and_grids_from_results_or_a_bundle(tmp_path):
+    results = tmp_path / "bench" / "results.jsonl"
+    images = results.parent / "results-images"
+    records = []
+    for scene in ("fern", "flower"):
+        gt = _png(images / f"{scene}-gt.png", (200, 10, 10))
+        for views in (3, 6):
+            for i, method in enumerate(sv.MAIN_METHODS):
+                names = {"render": _png(images / f"{scene}-{views}-{method}.png", (10, 40 * i, 10)), "gt": gt,
+                         "cdw_mask": None, "pseudo_view": None}
+                if method != "dualdiff3d-plain":
+                    names["cdw_mask"] = _png(images / f"{scene}-{views}-{method}-m.png", (128, 128, 128))
+                    names["pseudo_view"] = _png(images / f"{scene}-{views}-{method}-p.png", (0, 0, 200))
+                records.append(_record(scene, views, method, 0, 14.0 + i + views, images=names, cdw_step=900))
+    failed = {k: v for k, v in _record("fern", 9, "dualdiff3d", 0, 1.0).items() if k not in sv.OK_FIELDS}
+    results.write_text("\n".join(json.dumps(r) for r in records + [dict(failed, status="error", error="boom")]) + "\n")
+
+    out = report.write_report(report.load_inputs([results]), tmp_path / "docs" / "results.md")
+    text = out.read_text()
+    assert "## Main table" in text and "(paper, reported)" in text and "## Cost" in text
+    assert "boom" in text  # the failed run is listed
+    for name in ("psnr_vs_views.png", "grid-fern.png", "grid-flower.png"):
+        assert f"results/{name}" in text
+        with Image.open(out.parent / "results" / name) as image:
+            assert image.width > 300 and image.height > 150
+    # The grid shows the saved images: the ground-truth red of the test view is in it.
+    grid = np.asarray(Image.open(out.parent / "results" / "grid-fern.png").convert("RGB")).reshape(-1, 3)
+    assert ((grid[:, 0] == 200) & (grid[:, 1] == 10) & (grid[:, 2] == 10)).sum() > 50
+
+    bundle = sv.bundle(results, tmp_path / "bundle.tar")
+    with tarfile.open(bundle) as tar:
+        assert "results.jsonl" in tar.getnames() and any(n.startswith("results-images/") for n in tar.getnames())
+    from_bundle = report.load_inputs([bundle])
+    from_files = report.load_inputs([results])
+    assert from_bundle.records == from_files.records and from_bundle.images.keys() == from_files.images.keys()
+    assert report.main([str(bundle), "--out", str(tmp_path / "b" / "results.md")]) == 0

@@ -1,0 +1,217 @@
+"""The sparse-view harness (benchmarks/sparse_view.py): every method of a comparison gets the same split, seed and
+schedule; the command lines it builds are the configs it means; the paper's schedule and ablation grid are what it
+runs; results are validated and finished runs are not run twice."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import tyro
+
+from benchmarks import sparse_view as sv
+
+RRO_ONLY = f"{sv.RRO}."
+
+
+@pytest.fixture(scope="module")
+def configs():
+    """Base configs of the main methods, built once (nerfstudio's import is the slow part)."""
+    return {name: sv.base_config(sv.resolve_method(name)) for name in sv.MAIN_METHODS}
+
+
+def _scene(root: Path, name: str) -> Path:
+    scene = root / name
+    scene.mkdir(parents=True)
+    (scene / "poses_bounds.npy").write_bytes(b"")
+    return scene
+
+
+def _settings(tmp_path: Path, **kw) -> sv.Settings:
+    return sv.Settings(out=tmp_path / "results.jsonl", runs_dir=tmp_path / "runs", **kw)
+
+
+def test_the_rro_methods_need_the_rro_loop(configs):
+    assert sv.has_field(configs["dualdiff3d"], sv.RRO), "dualdiff3d has no RRO loop in this build"
+    assert not sv.has_field(configs["dualdiff3d-plain"], sv.RRO)
+
+
+def test_paper_schedule_is_the_methods_default(configs):
+    """The default schedule (30k plain + 15 rounds every 2k, validation every 500) changes nothing the methods
+    already set, apart from switching off nerfstudio's periodic full eval (ns-eval evaluates the test views)."""
+    schedule = sv.Schedule()
+    assert schedule.resolved() == {"iterations": 60000, "plain_iterations": 30000, "refine_every": 2000,
+                                   "validate_every": 500, "rounds": 15}
+    for name, config in configs.items():
+        changed = {k: v for k, v in schedule.overrides(config).items() if sv.get_field(config, k) != v}
+        assert changed == {"steps_per_eval_all_images": 0}, name
+
+
+def test_a_shortened_schedule_keeps_the_papers_shape(configs):
+    """10k iterations: half plain, the same 15 rounds as the RRO loop's own schedule counts, 4 validations a round."""
+    from dualdiff3d_ns.rro.schedule import RROSchedule
+
+    s = sv.Schedule(10000).resolved()
+    assert s["plain_iterations"] == 5000 and s["rounds"] == 15
+    assert RROSchedule(s["plain_iterations"], s["refine_every"], s["iterations"], s["validate_every"]).num_rounds == 15
+    assert s["refine_every"] // s["validate_every"] == 4
+    overrides = sv.Schedule(10000).overrides(configs["dualdiff3d"])
+    assert overrides["optimizers.means.scheduler.max_steps"] == 5000  # the position lr has decayed when rounds start
+    assert overrides["pipeline.model.stop_split_at"] == 5000
+    assert overrides[f"{sv.RRO}.refine_start"] == 5000
+
+
+def test_methods_share_split_seed_and_schedule(tmp_path, configs):
+    scene = _scene(tmp_path, "fern")
+    settings = _settings(tmp_path, schedule=sv.Schedule(2000))
+    cache = dict(configs)
+    plans = {m: sv.plan_run(sv.Run(scene, 6, m, 3), settings, cache) for m in sv.MAIN_METHODS}
+    shared = [{k: v for k, v in p.overrides.items() if not k.startswith(RRO_ONLY) and k not in p.method.overrides}
+              for p in plans.values()]
+    assert all(s == shared[0] for s in shared)
+    assert shared[0][f"{sv.DATAPARSER}.split.num_train_views"] == 6 and shared[0]["machine.seed"] == 3
+    # The RRO methods differ only in the refiner and the two reliability components.
+    difix, dualdiff = plans["dualdiff3d-difix"].overrides, plans["dualdiff3d"].overrides
+    assert {k for k in difix if difix[k] != dualdiff.get(k)} == {f"{sv.RRO}.refiner_mode", f"{sv.RRO}.psf.enabled",
+                                                                  f"{sv.RRO}.cdw.enabled"}
+    assert (difix[f"{sv.RRO}.refiner_mode"], difix[f"{sv.RRO}.psf.enabled"], difix[f"{sv.RRO}.cdw.enabled"]) == ("difix", False, False)
+    assert dualdiff[f"{sv.RRO}.seed"] == 3
+    assert len({p.config_hash for p in plans.values()}) == 3
+
+
+def test_command_line_parses_to_the_planned_config(tmp_path, configs):
+    """What ns-train's tyro makes of the harness's flags is exactly the planned config."""
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    scene = _scene(tmp_path, "fern")
+    settings = _settings(tmp_path, schedule=sv.Schedule(3000), downscale_factor=4)
+    planned = sv.plan_run(sv.Run(scene, 9, "dualdiff3d-difix", 1), settings, dict(configs))
+    cmd = sv.train_command(planned, settings)
+    flags = cmd[cmd.index("dualdiff3d") + 1 :]
+    parsed = tyro.cli(tyro.conf.FlagConversionOff[TrainerConfig], default=sv.base_config(planned.method), args=flags)
+    for dotted, value in planned.overrides.items():
+        assert sv.get_field(parsed, dotted) == value, dotted
+    assert parsed.method_name == "dualdiff3d-difix" and parsed.timestamp == planned.stamp
+    assert sv.run_dir_of(planned, settings) == settings.runs_dir / "fern" / "dualdiff3d-difix" / planned.stamp
+
+
+def test_resumed_command_trains_only_the_remaining_steps(tmp_path, configs):
+    """nerfstudio trains max_num_iterations more steps after a loaded checkpoint: ask for what is left."""
+    scene = _scene(tmp_path, "fern")
+    settings = _settings(tmp_path, schedule=sv.Schedule(100))
+    planned = sv.plan_run(sv.Run(scene, 3, "dualdiff3d-plain", 0), settings, dict(configs))
+    cmd = sv.train_command(planned, settings, resume_from=39)
+    assert cmd[cmd.index("--max_num_iterations") + 1] == "60"
+    assert cmd.count("--max_num_iterations") == 1
+    assert cmd[cmd.index("--load_dir") + 1] == str(sv.run_dir_of(planned, settings) / "nerfstudio_models")
+
+
+def test_training_state_drops_a_truncated_checkpoint(tmp_path):
+    models = tmp_path / "run" / "nerfstudio_models"
+    models.mkdir(parents=True)
+    assert sv.training_state(tmp_path / "run", 99) == ("fresh", None)
+    torch.save({"step": 39}, models / "step-000000039.ckpt")
+    (models / "step-000000059.ckpt").write_bytes(b"PK\x03\x04 truncated by a killed command")
+    assert sv.training_state(tmp_path / "run", 99) == ("resume", 39)
+    assert not (models / "step-000000059.ckpt").exists()
+    torch.save({"step": 99}, models / "step-000000099.ckpt")
+    (tmp_path / "run" / "config.yml").write_text("")
+    assert sv.training_state(tmp_path / "run", 99) == ("done", None)
+
+
+def test_ablation_presets_are_the_papers_grid():
+    """(a) neither, (b) PSF, (c) CDW, (d) both, each with the DualDiff and the Difix-mode refiner, 3 views."""
+    from dualdiff3d_ns.method_configs import load_preset
+
+    seen = set()
+    for variant in sv.ABLATION:
+        config = load_preset(sv.CONFIGS_DIR / f"{variant.preset}.yaml")
+        rro = sv.get_field(config, sv.RRO)
+        assert (rro.refiner_mode, rro.psf.enabled, rro.cdw.enabled) == (variant.refiner, variant.psf, variant.cdw)
+        assert sv.get_field(config, f"{sv.DATAPARSER}.split.num_train_views") == sv.ABLATION_VIEWS
+        seen.add((variant.variant, variant.refiner))
+    assert len(seen) == 8 and {v for v, _ in seen} == {"a", "b", "c", "d"}
+
+
+def test_flags_put_dataparser_fields_after_its_subcommand():
+    top, dataparser = sv.flag_tokens({"machine.seed": 1, f"{sv.DATAPARSER}.split.num_train_views": 3,
+                                      f"{sv.RRO}.psf.enabled": False, f"{sv.RRO}.refine_stop": None})
+    assert top == ["--machine.seed", "1", f"--{sv.RRO}.psf.enabled", "False", f"--{sv.RRO}.refine_stop", "None"]
+    assert dataparser == ["--split.num_train_views", "3"]
+
+
+def test_common_overrides_apply_where_the_field_exists(tmp_path, configs):
+    scene = _scene(tmp_path, "fern")
+    settings = _settings(tmp_path, common={f"{sv.RRO}.refine_batch_size": 2, "pipeline.model.num_random": 500})
+    cache = dict(configs)
+    plain = sv.plan_run(sv.Run(scene, 3, "dualdiff3d-plain", 0), settings, cache)
+    full = sv.plan_run(sv.Run(scene, 3, "dualdiff3d", 0), settings, cache)
+    assert f"{sv.RRO}.refine_batch_size" not in plain.overrides and full.overrides[f"{sv.RRO}.refine_batch_size"] == 2
+    assert plain.overrides["pipeline.model.num_random"] == full.overrides["pipeline.model.num_random"] == 500
+    with pytest.raises(sv.BenchmarkError, match="pipeline.model.num_randon"):
+        sv.check_common_overrides({"pipeline.model.num_randon": 1}, configs)
+
+
+def test_scenes_are_the_llff_folders_under_the_root_plus_given_ones(tmp_path):
+    root = tmp_path / "llff"
+    fern, flower = _scene(root, "fern"), _scene(root, "flower")
+    (root / "notes").mkdir()
+    extra = _scene(tmp_path / "elsewhere", "sample")
+    assert sv.find_scenes(root, [extra]) == [fern, flower, extra]
+    assert sv.find_scenes(fern) == [fern]
+    assert sv.find_scenes(root, names=["flower"]) == [flower]
+    with pytest.raises(sv.BenchmarkError, match="no LLFF scene"):
+        sv.find_scenes(root / "notes")
+    with pytest.raises(sv.BenchmarkError, match="not an LLFF scene"):
+        sv.find_scenes(None, [root / "notes"])
+
+
+def _record(**kw):
+    record = {
+        "schema": sv.SCHEMA_VERSION, "run_id": "fern-3v-dualdiff3d-s0", "status": "ok", "scene": "fern", "views": 3,
+        "method": "dualdiff3d", "label": "DualDiff3D", "seed": 0, "iterations": 100, "schedule": {}, "overrides": {},
+        "config_hash": "abcd1234", "git_commit": "unknown", "card": "cpu", "finished_at": "2026-01-01T00:00:00+00:00",
+        "metrics": {"psnr": 15.0, "ssim": 0.5, "lpips": 0.4}, "split": {"train": [1, 2, 3], "test": [0]},
+        "wall_s": 10.0, "train_s": None, "step_ms": None, "segments": 1, "peak_gpu_mb": None, "refine_s": None,
+        "refine_rounds": None, "rollbacks": None, "images": {k: None for k in sv.IMAGE_KEYS},
+    }
+    record.update(kw)
+    return record
+
+
+def test_record_schema_names_the_bad_field(tmp_path):
+    sv.validate_record(_record())
+    sv.validate_record({k: v for k, v in _record(status="error").items() if k not in sv.OK_FIELDS})
+    with pytest.raises(sv.BenchmarkError, match="'wall_s'"):
+        sv.validate_record({k: v for k, v in _record().items() if k != "wall_s"})
+    with pytest.raises(sv.BenchmarkError, match="metrics.lpips"):
+        sv.validate_record(_record(metrics={"psnr": 1.0, "ssim": 0.1}))
+    with pytest.raises(sv.BenchmarkError, match="'views' is str"):
+        sv.validate_record(_record(views="3"))
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(json.dumps(_record()) + "\n{not json\n")
+    with pytest.raises(sv.BenchmarkError, match="bad.jsonl:2"):
+        sv.read_records(bad)
+
+
+def test_finished_runs_are_skipped(tmp_path, configs):
+    """A run whose finished line (same settings) is in --out is not run again; a failed or changed one is."""
+    scene = _scene(tmp_path, "fern")
+    settings = _settings(tmp_path, schedule=sv.Schedule(100))
+    cache = dict(configs)
+    done, failed = (sv.plan_run(sv.Run(scene, 3, "dualdiff3d-plain", seed), settings, cache) for seed in (0, 1))
+    longer = sv.plan_run(done.run, _settings(tmp_path, schedule=sv.Schedule(200)), cache)
+    sv.append_record(settings.out, _record(run_id=done.run.run_id, config_hash=done.config_hash))
+    sv.append_record(settings.out, {k: v for k, v in _record(run_id=failed.run.run_id, config_hash=failed.config_hash,
+                                                              status="error").items() if k not in sv.OK_FIELDS})
+    records = sv.read_records(settings.out)
+    assert [r["status"] for r in records] == ["ok", "error"]
+    assert sv.pending([done, failed, longer], records) == [failed, longer]
+
+
+def test_git_commit_is_unknown_outside_a_checkout(tmp_path):
+    assert sv.git_commit(tmp_path) == ("unknown", None)
+    commit, _ = sv.git_commit()
+    assert commit == "unknown" or len(commit) == 40
