@@ -102,7 +102,7 @@ def test_tensorboard_shows_rounds_images_and_the_pseudo_view_loss(trained):
     acc = EventAccumulator(str(next(trained.glob("events.out.tfevents.*"))), size_guidance={"images": 0, "scalars": 0})
     acc.Reload()
     scalars, images = set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
-    assert {"RRO/validation_psnr", "RRO/accepted_views", "RRO/rejected_views", "RRO/pool_size"} <= scalars
+    assert {"RRO/validation_psnr", "RRO/accepted_views", "RRO/rejected_views", "RRO/kept_pixels", "RRO/pool_size"} <= scalars
     assert "Train Loss Dict/pseudo_l1" in scalars and "Train Loss Dict/pseudo_lpips" in scalars
     for name in ("low_quality_render", "refined", "reference", "M", "c_var", "c_diff", "c_proj"):
         assert f"RRO/view_0/{name}" in images

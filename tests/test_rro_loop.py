@@ -97,6 +97,7 @@ def test_a_round_renders_refines_and_pools_psf_views():
     assert len(decisions) == 2 and all(d["accepted"] and d["round"] == 0 for d in decisions)
     assert {d["reference"] for d in decisions} <= {0, 1, 2}
     assert loop.history[0]["accepted"] == 2 and loop.history[0]["status"] == "ok"
+    assert loop.history[0]["kept_pixels"] == 2 * H * W and loop.history[0]["zeroed_pixels"] == 0  # M = 1
     # With CDW on, the tiny random-weight refiner's output disagrees with the real views: every view is weighed
     # and the decision recorded; its terms are in [0, 1].
     loop_on = _loop(model, cdw=True)

@@ -289,21 +289,26 @@ class RROLoop:
         self.monitor.start_round(self.baseline_psnr, watch=accepted > 0)
         seconds = time.perf_counter() - t0
         rejected = len(decisions) - accepted
-        kept_pixels = sum(d["kept_fraction"] for d in decisions if d["accepted"])
+        kept = sum(round(d["kept_fraction"] * d["pixels"]) for d in decisions if d["accepted"])
+        zeroed = sum(d["pixels"] for d in decisions if d["accepted"]) - kept
+        rejected_pixels = sum(d["pixels"] for d in decisions if not d["accepted"])
         summary = {
             "round": round_idx, "step": int(step), "status": status, "candidates": len(decisions),
-            "accepted": accepted, "rejected": rejected, "pool_size": len(self.pool), "seconds": seconds,
+            "accepted": accepted, "rejected": rejected, "kept_pixels": kept, "zeroed_pixels": zeroed,
+            "rejected_view_pixels": rejected_pixels, "pool_size": len(self.pool), "seconds": seconds,
             "baseline_psnr": self.baseline_psnr, "width": float(self.sampler.width(round_idx)),
         }
         self.history.append(summary)
         self._log({"event": "round", **summary})
-        for name, value in (("accepted_views", accepted), ("rejected_views", rejected), ("pool_size", len(self.pool)),
-                            ("round_seconds", seconds), ("mean_kept_pixel_fraction", kept_pixels / max(accepted, 1))):
+        for name, value in (("accepted_views", accepted), ("rejected_views", rejected), ("kept_pixels", kept),
+                            ("zeroed_pixels", zeroed), ("rejected_view_pixels", rejected_pixels),
+                            ("pool_size", len(self.pool)), ("round_seconds", seconds)):
             writer.put_scalar(name=f"RRO/{name}", scalar=value, step=step)
         colour = "green" if status == "ok" else "yellow"
         CONSOLE.print(
             f"[bold {colour}][RRO] round {round_idx + 1}/{self.schedule.num_rounds} @ step {step}: "
-            f"{accepted}/{len(decisions)} views accepted, {rejected} rejected, pool {len(self.pool)}, "
+            f"{accepted}/{len(decisions)} views accepted ({kept} pixels kept, {zeroed} zeroed), {rejected} rejected, "
+            f"pool {len(self.pool)}, "
             f"baseline PSNR {self.baseline_psnr:.2f} dB ({self.validation_mode}), {seconds:.1f} s"
             + ("" if status == "ok" else f" — {status}")
         )
@@ -412,7 +417,7 @@ class RROLoop:
             "round": round_idx, "step": int(step), "view": int(i),
             "anchor": idx[int(cands.anchor_indices[i])], "partner": idx[int(cands.partner_indices[i])],
             "t": float(cands.t[i]), "reference": idx[int(cands.reference_indices[i])],
-            **result.decision.to_dict(),
+            "pixels": int(result.m.numel()), **result.decision.to_dict(),
         }
 
     def _log_decision(self, record: Dict[str, Any]) -> None:
