@@ -111,7 +111,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--absgrad", action="store_true", help="also compare/measure absgrad (splatfacto's default)")
     ap.add_argument("--memory-budget-mb", type=float, default=TorchRasterConfig.memory_budget_mb)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     device = args.device
     if device == "cuda" and not torch.cuda.is_available():
@@ -128,8 +131,11 @@ def main() -> None:
         "date": time.strftime("%Y-%m-%d"), "device": device, "n_gaussians": n, "width": W, "height": H,
         "cameras": C, "sh_degree": args.sh_degree, "torch": torch.__version__, "threads": torch.get_num_threads(),
         "machine": torch.cuda.get_device_name() if device == "cuda" else platform.processor() or platform.machine(),
-        "absgrad": args.absgrad,
+        "absgrad": args.absgrad, "repeats": repeats,
     }
+    if device == "cpu":
+        with open("/proc/loadavg") as f:  # the dev machine is shared: record how busy it was
+            result["loadavg_1min_before"] = float(f.read().split()[0])
 
     def torch_run():
         return run_once(params, Ks, W, H, args.sh_degree, "torch", weights, device, cfg, args.absgrad)
@@ -148,6 +154,8 @@ def main() -> None:
     if device == "cpu":
         result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         result["rss_before_render_mb"] = rss_before
+        with open("/proc/loadavg") as f:
+            result["loadavg_1min_after"] = float(f.read().split()[0])
         rows += [("peak RSS MB (process)", f"{result['peak_rss_mb']:.0f}"),
                  ("RSS before rendering MB", f"{rss_before:.0f}")]
     else:

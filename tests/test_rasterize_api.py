@@ -174,3 +174,17 @@ def test_default_strategy_grows_and_prunes_with_the_torch_backend(absgrad):
     assert all(len(p) == sizes[2] for p in params.values())
     assert all(optimizers[k].state[optimizers[k].param_groups[0]["params"][0]]["exp_avg"].shape == params[k].shape
                for k in params)
+
+
+def test_nothing_visible_renders_background_and_still_backpropagates():
+    """All Gaussians behind the camera (or none at all, e.g. after pruning): background image, zero gradients."""
+    means, quats, scales, opacities, colors, viewmats, Ks = scene(10, 16, 12)
+    means = means * torch.tensor([1.0, 1.0, -1.0])
+    for n in (10, 0):
+        params = [t[:n].clone().requires_grad_() for t in (means, quats, scales, opacities, colors)]
+        img, alpha, info = rasterization(*params, viewmats, Ks, 16, 12, backend="torch", absgrad=True,
+                                         backgrounds=torch.tensor([[0.1, 0.2, 0.3]]))
+        assert torch.allclose(img, torch.tensor([0.1, 0.2, 0.3]).expand(1, 12, 16, 3)) and alpha.abs().max() == 0
+        (img.sum() + alpha.sum()).backward()
+        assert all(p.grad is not None and p.grad.abs().sum() == 0 for p in params)
+        assert info["means2d"].absgrad.shape == (1, n, 2)

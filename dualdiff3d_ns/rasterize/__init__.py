@@ -141,7 +141,11 @@ def rasterization(
 
     Returns: render_colors [C,H,W,D'] (D' = D, 1 or D+1 by render_mode), render_alphas [C,H,W,1], info dict
     with "means2d" [C,N,2] (non-leaf; its .grad / .absgrad feed densification), "radii" [C,N] int32 (0 = culled),
-    "depths", "conics", "opacities", "width", "height", "n_cameras", "tile_size", "gaussian_ids", "camera_ids".
+    "depths", "conics", "opacities", "width", "height", "n_cameras", "tile_size", "gaussian_ids", "camera_ids",
+    and "backend" (the one that ran); the torch backend adds "n_pairs" (pixel-Gaussian pairs evaluated) and
+    "checkpointed" (chunks recomputed in backward).
+
+    Note: gsplat 1.4.0 clamps alpha at 0.999 (not the Inria rasterizer's 0.99); both backends do.
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, backgrounds, render_mode,
                   rasterize_mode)

@@ -11,7 +11,8 @@ re-derived from its CUDA kernels and written with plain torch ops so autograd gi
 
 For speed each 16x16 tile is processed as ``block_size``-pixel sub-blocks: a Gaussian is kept in a sub-block only
 if the sub-block lies in one of its gsplat tiles AND some pixel of it can reach alpha >= 1/255. That drops only
-(pixel, Gaussian) pairs gsplat skips anyway, so the result is unchanged. Sub-blocks are processed in chunks whose
+(pixel, Gaussian) pairs gsplat skips anyway, so the result is unchanged (up to float rounding: the exponent is
+evaluated as an expanded quadratic, one batched matmul per chunk). Sub-blocks are processed in chunks whose
 per-block Gaussian lists are padded to a common length; the chunk size follows a memory budget and, when the whole
 image does not fit the budget, each chunk is recomputed in backward (activation checkpointing).
 """
@@ -41,9 +42,9 @@ _SH_C1 = 0.48860251190292
 
 @dataclass
 class TorchRasterConfig:
-    """Speed/memory knobs of the pure-torch rasterizer; none of them changes the rendered values."""
+    """Speed/memory knobs of the pure-torch rasterizer; none of them changes the rendered values (beyond rounding)."""
 
-    memory_budget_mb: float = 1024.0
+    memory_budget_mb: float = 2048.0
     """autograd memory one chunk of pixel blocks may use (MiB); also the threshold above which chunks are
     recomputed in backward instead of being kept."""
     block_size: int = 4
@@ -52,7 +53,7 @@ class TorchRasterConfig:
     """a chunk only takes blocks with at least this fraction of its longest Gaussian list (bounds padding waste)."""
     checkpoint: str = "auto"
     """"auto": recompute chunks in backward only when the whole image exceeds the budget; "always"; "never"."""
-    bytes_per_pair: int = 96
+    bytes_per_pair: int = 64
     """estimated autograd bytes per (pixel, Gaussian) pair, used to turn the budget into a chunk size."""
 
 
@@ -423,7 +424,7 @@ class _AbsGradAccumulator:
 
         def hook(g: Tensor):
             with torch.no_grad():
-                per_pixel = torch.matmul(self.basis, coef) * g[:, None]  # [B, 2, P, L]
+                per_pixel = torch.matmul(self.basis, coef).mul_(g[:, None])  # [B, 2, P, L]
                 summed = torch.linalg.vector_norm(per_pixel, ord=1, dim=2)  # sum over pixels of |.|, [B, 2, L]
                 self.acc.index_add_(0, ids.reshape(-1), summed.transpose(1, 2).reshape(-1, 2))
 
@@ -459,6 +460,10 @@ def rasterize_torch(
 ) -> Tuple[Tensor, Tensor, Dict]:
     """gsplat-compatible rasterization (packed=False) in plain torch; see ``dualdiff3d_ns.rasterize``."""
     cfg = config or TorchRasterConfig()
+    if cfg.checkpoint not in ("auto", "always", "never"):
+        raise TorchRasterInputError(
+            f"TorchRasterConfig.checkpoint must be 'auto', 'always' or 'never', got {cfg.checkpoint!r}"
+        )
     if tile_size % cfg.block_size != 0:
         block_size = tile_size  # sub-blocks must tile each gsplat tile exactly
     else:
@@ -552,6 +557,8 @@ def rasterize_torch(
     full = means.new_zeros(C * n_img_blocks, P, D + 1)
     if outs:
         full = full.index_copy(0, torch.cat(out_blocks), torch.cat(outs))
+    else:  # nothing visible: keep the (all-background) image in the graph so loss.backward() still works
+        full = full + table[:0].sum()
     img = full.reshape(C, binning.n_blocks_y, binning.n_blocks_x, block_size, block_size, D + 1)
     img = img.permute(0, 1, 3, 2, 4, 5).reshape(
         C, binning.n_blocks_y * block_size, binning.n_blocks_x * block_size, D + 1
