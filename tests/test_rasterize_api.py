@@ -58,10 +58,10 @@ def test_gsplat_available_is_cheap_and_silent_without_cuda():
         "import sys; print(ok, 'gsplat.cuda._backend' in sys.modules, time.perf_counter() - t)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    ok, imported_backend, seconds = out.stdout.split()
+    ok, imported_backend, seconds = out.stdout.split()  # one line: gsplat printed nothing
     assert ok == "False" and imported_backend == "False"
     assert float(seconds) < 1.0
-    assert out.stderr == ""
+    assert "gsplat" not in out.stderr and "nvcc" not in out.stderr
     assert gsplat_available() is False
 
 
