@@ -1,5 +1,6 @@
-# The embedded sample scene (dualdiff3d-sample OUT_DIR): small enough for a 2-core CPU in a few minutes.
-method: dualdiff3d-plain
+# The embedded sample scene (dualdiff3d-sample OUT_DIR): DualDiff3D sized for a 2-core CPU (a few minutes).
+# 150 plain iterations, then refinement rounds at 150, 200, 250 with validation every 10 iterations.
+method: dualdiff3d
 overrides:
   max_num_iterations: 300
   steps_per_save: 300
@@ -14,4 +15,8 @@ overrides:
   pipeline.model.refine_every: 50
   pipeline.model.sh_degree_interval: 100
   pipeline.model.stop_split_at: 250
-  optimizers.means.scheduler.max_steps: 300
+  optimizers.means.scheduler.max_steps: 150
+  pipeline.datamanager.rro.refine_start: 150
+  pipeline.datamanager.rro.refine_every: 50
+  pipeline.datamanager.rro.validate_every: 10
+  pipeline.datamanager.rro.psf.num_candidates: 4

@@ -133,6 +133,9 @@ def apply_overrides(config: Any, overrides: Dict[str, Any], source: str = "overr
         *parents, leaf = dotted.split(".")
         node = config
         for part in parents:
+            if isinstance(node, dict) and part in node:  # e.g. optimizers.means.scheduler
+                node = node[part]
+                continue
             if not hasattr(node, part):
                 raise PresetError(f"{source}: {dotted!r}: {type(node).__name__} has no field {part!r}")
             node = getattr(node, part)

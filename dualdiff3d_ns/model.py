@@ -131,8 +131,8 @@ class DualDiff3DModel(SplatfactoModel):
         if not self.config.random_init:
             CONSOLE.log("[yellow]random_init=False but the dataparser gave no SfM points: using random points")
         lo, hi = self.init_bounds()
-        generator = torch.Generator().manual_seed(0)
-        means = lo + (hi - lo) * torch.rand(self.config.num_random, 3, generator=generator)
+        # The global RNG: nerfstudio seeds it from --machine.seed before the model is built.
+        means = lo + (hi - lo) * torch.rand(self.config.num_random, 3)
         CONSOLE.log(f"Initialising {self.config.num_random} random Gaussians in the box {lo.tolist()} .. {hi.tolist()}")
         return means, None
 
@@ -175,6 +175,26 @@ class DualDiff3DModel(SplatfactoModel):
     @property
     def device(self) -> torch.device:
         return self.gauss_params["means"].device
+
+    # ------------------------------------------------------------------ training hooks
+    def get_training_callbacks(self, training_callback_attributes):
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+        optimizers = training_callback_attributes.optimizers
+        bound = {"done": False}
+
+        def rebind_after_load(step: int) -> None:
+            # splatfacto's load_state_dict (ns-train --load-dir) replaces the Gaussian Parameters; nerfstudio's
+            # optimizers were built before and would step the orphans. Point them at the live ones once.
+            if bound["done"] or optimizers is None:
+                return
+            bound["done"] = True
+            from dualdiff3d_ns.rro.rollback import rebind_optimizers
+
+            rebind_optimizers(self.gauss_params, optimizers)
+
+        from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+
+        return [TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], rebind_after_load)] + callbacks
 
     # ------------------------------------------------------------------ rendering
     def drop_rate(self) -> float:
@@ -269,11 +289,12 @@ class DualDiff3DModel(SplatfactoModel):
         pred = outputs["rgb"]
         mask = self._downscale_if_required(batch["confidence_mask"].to(self.device).float())
         l1 = (mask * (target - pred).abs()).sum() / (3.0 * mask.sum()).clamp_min(1e-8)
-        loss = {"pseudo_l1": l1 * batch.get("loss_weight", 1.0)}
+        weight = batch.get("loss_weight", 1.0)  # the pool's weight of the whole L_refine vs real views
+        loss = {"pseudo_l1": l1 * weight}
         eta = float(batch.get("lpips_weight", 0.0))
         if eta > 0:
             to_lpips = lambda im: im.permute(2, 0, 1)[None] * 2.0 - 1.0  # noqa: E731  [H,W,3] in [0,1] -> [1,3,H,W] in [-1,1]
-            loss["pseudo_lpips"] = eta * self.perceptual_loss()(to_lpips(pred), to_lpips(target)).mean()
+            loss["pseudo_lpips"] = weight * eta * self.perceptual_loss()(to_lpips(pred), to_lpips(target)).mean()
         return loss
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:

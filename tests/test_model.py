@@ -14,7 +14,8 @@ from dualdiff3d_ns.model import DualDiff3DModelConfig
 
 
 def make_model(**overrides):
-    config = DualDiff3DModelConfig(rasterizer_backend="torch", num_random=300, sh_degree=0, num_downscales=0, **overrides)
+    settings = dict(rasterizer_backend="torch", num_random=300, sh_degree=0, num_downscales=0)
+    config = DualDiff3DModelConfig(**{**settings, **overrides})
     aabb = torch.tensor([[-1.0, -1.0, -3.0], [1.0, 1.0, -1.0]])
     return config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb})
 
@@ -134,3 +135,25 @@ def test_pseudo_view_lpips_term(lpips_weights_dir):
     sum(loss.values()).backward()
     assert torch.isfinite(model.means.grad).all()
     assert not any(k.startswith("_perceptual") or "lpips" in k for k in model.state_dict())  # never checkpointed
+
+
+def test_resume_points_the_optimizers_at_the_loaded_gaussians():
+    """ns-train --load-dir: splatfacto's load_state_dict replaces the Parameters after the optimizers exist."""
+    from types import SimpleNamespace
+
+    from nerfstudio.engine.callbacks import TrainingCallbackAttributes
+
+    trained, resumed = make_model(), make_model(num_random=120)
+    adam = {name: torch.optim.Adam([p], lr=1e-3) for name, p in resumed.gauss_params.items()}
+    optimizers = SimpleNamespace(optimizers=adam, parameters={n: [p] for n, p in resumed.gauss_params.items()})
+    attrs = TrainingCallbackAttributes(optimizers=optimizers, grad_scaler=None, pipeline=None, trainer=None)
+    callbacks = resumed.get_training_callbacks(attrs)
+    resumed.load_state_dict(trained.state_dict())
+    assert adam["means"].param_groups[0]["params"][0] is not resumed.gauss_params["means"]
+    for cb in callbacks:
+        if cb.func.__name__ == "rebind_after_load":
+            cb.run_callback_at_location(0, cb.where_to_run[0])
+    for name, param in resumed.gauss_params.items():
+        assert adam[name].param_groups[0]["params"][0] is param
+        assert optimizers.parameters[name][0] is param
+    assert resumed.means.shape == (300, 3)

@@ -1,0 +1,40 @@
+"""Methods and presets: every preset of configs/ builds a TrainerConfig; bad presets fail with one clear error."""
+
+from __future__ import annotations
+
+import pytest
+
+from dualdiff3d_ns.method_configs import PresetError, apply_overrides, build_trainer_config, list_presets, load_preset
+
+
+def test_both_methods_share_model_and_schedule_and_differ_only_in_refinement():
+    full, plain = build_trainer_config("dualdiff3d"), build_trainer_config("dualdiff3d-plain")
+    assert full.max_num_iterations == plain.max_num_iterations == 60_000
+    assert full.pipeline.model == plain.pipeline.model
+    assert hasattr(full.pipeline.datamanager, "rro") and not hasattr(plain.pipeline.datamanager, "rro")
+    assert full.machine.device_type in ("cpu", "cuda")
+
+
+@pytest.mark.parametrize("name", list_presets())
+def test_every_preset_loads(name):
+    config = load_preset(name)
+    assert config.method_name in ("dualdiff3d", "dualdiff3d-plain")
+
+
+def test_sample_scene_preset_values_reach_nested_dataclasses_and_dicts():
+    config = load_preset("sample-scene")
+    assert config.pipeline.datamanager.dataparser.split.num_train_views == 6
+    assert config.pipeline.datamanager.dataparser.downscale_factor == 1
+    assert config.optimizers["means"]["scheduler"].max_steps == 150
+    assert config.pipeline.datamanager.rro.refine_start == 150
+
+
+def test_unknown_fields_and_presets_give_clear_errors(tmp_path):
+    with pytest.raises(PresetError, match="has no field 'num_randm'"):
+        apply_overrides(build_trainer_config("dualdiff3d-plain"), {"pipeline.model.num_randm": 3})
+    with pytest.raises(PresetError, match="not found"):
+        load_preset("no-such-preset")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("overrides: {}\n")
+    with pytest.raises(PresetError, match="missing 'method'"):
+        load_preset(bad)
