@@ -1,0 +1,374 @@
+"""Training the DualDiff refiner on triplets (paper §Loss Function, §Implementation Details): `dualdiff3d-train-refiner`.
+
+Adam (lr 2e-5, batch 8, 10k iterations: the paper's), loss L2 + LPIPS + 0.1 · Gram, bf16 autocast on CUDA,
+checkpoints in our `save_refiner` format plus optimizer/step state, exact resume, tensorboard curves and sample
+grids. Runs unchanged under `torchrun` (DDP over NCCL on CUDA, gloo on CPU): WORLD_SIZE > 1 starts a process group,
+every rank draws its share of each global step's batch through a DistributedSampler, rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Literal, Optional
+
+import torch
+import torch.distributed as dist
+
+from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
+from ..model import DualDiffRefiner
+from .forward import TrainableRefiner
+from .losses import RefinerLoss, RefinerLossConfig
+from .triplets import TripletDataset, TripletsError
+
+STATE_FILE = "trainer_state.pt"
+REFINER_DIR = "refiner"
+
+
+class TrainConfigError(ValueError):
+    """A RefinerTrainConfig field or a checkpoint to resume from is unusable (the message names it)."""
+
+
+@dataclass
+class RefinerTrainConfig:
+    """Train the DualDiff refiner on triplets made by `dualdiff3d-make-triplets`."""
+
+    triplets: Path = Path("triplets")
+    """Triplet folder (or its manifest.json); the "train" triplets are used, "eval" ones only for sample grids."""
+    output_dir: Path = Path("outputs/refiner")
+    """Run folder: checkpoints/step-NNNNNNN/, tensorboard/, final/ (the last weights in our format)."""
+    init_weights: Optional[Path] = None
+    """Start from these weights (Difix folder / .pkl / our checkpoint, as load_refiner reads them; paper: Difix);
+    None = a random-weight refiner of `size` (from scratch)."""
+    size: Literal["sd-turbo", "tiny"] = "sd-turbo"
+    """Layout of a from-scratch refiner (ignored with init_weights)."""
+    mode: Literal["dualdiff", "difix"] = "dualdiff"
+    """Train both branches with SAA (dualdiff) or the structure branch alone (difix, ablation)."""
+    base_model: Optional[Path] = None
+    """sd-turbo folder, needed when init_weights is a Difix training .pkl."""
+    lr: float = 2e-5
+    """Adam learning rate (paper 2e-5, constant)."""
+    weight_decay: float = 0.0
+    """Decoupled weight decay of AdamW (paper: plain Adam = 0; Difix: 1e-2)."""
+    betas: List[float] = field(default_factory=lambda: [0.9, 0.999])
+    """Adam betas."""
+    grad_clip: float = 1.0
+    """Max global gradient norm (Difix: 1.0); <= 0 disables clipping."""
+    batch_size: int = 8
+    """Global batch size (paper 8), split evenly over the DDP ranks."""
+    max_steps: int = 10_000
+    """Optimizer steps (paper 10k)."""
+    crop_size: int = 512
+    """Side (px) of the random square crop taken at the same place from rendered view, ground truth and reference
+    (so triplets of any size batch together); clamped to the smallest triplet."""
+    train_vae_base: bool = False
+    """Also train the VAE decoder's base weights (from scratch they are random; with Difix weights only the
+    decoder LoRA and skip convs are trained, as in Difix). The encoder is always frozen."""
+    loss: RefinerLossConfig = field(default_factory=RefinerLossConfig)
+    """Loss weights (paper: 1 · L2 + 1 · LPIPS + 0.1 · Gram)."""
+    mixed_precision: bool = True
+    """bf16 autocast on CUDA with fp32 master weights (no effect on CPU)."""
+    steps_per_save: int = 1000
+    """Write a checkpoint every this many steps (and at the end)."""
+    steps_per_log: int = 20
+    """Log the loss terms to tensorboard every this many steps."""
+    steps_per_image: int = 500
+    """Write a sample grid (rendered | refined | ground truth | reference) every this many steps; 0 = never."""
+    resume: Optional[Path] = None
+    """Checkpoint folder to resume from (checkpoints/step-N), or "latest" = the newest in output_dir."""
+    seed: int = 0
+    """Seed of the initial weights, the data order, the crops and the posterior/forward noise."""
+    device: Optional[str] = None
+    """Torch device; None = this rank's CUDA device if available, else the CPU."""
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "max_steps", "crop_size", "steps_per_save", "steps_per_log"):
+            if getattr(self, name) < 1:
+                raise TrainConfigError(f"RefinerTrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise TrainConfigError(f"RefinerTrainConfig.lr must be > 0, got {self.lr}")
+
+
+# ---------------------------------------------------------------------------------------------- distributed
+@dataclass
+class DistInfo:
+    """This process's place in the (possibly single-process) job."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> DistInfo:
+    """Start a process group when launched by torchrun (WORLD_SIZE > 1): NCCL on CUDA, gloo on CPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    info = DistInfo(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
+    if not dist.is_initialized():
+        if torch.cuda.is_available():
+            torch.cuda.set_device(info.local_rank)
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+    return info
+
+
+# ---------------------------------------------------------------------------------------------- trainer
+def trainable_parameters(refiner: DualDiffRefiner, train_vae_base: bool) -> Dict[str, torch.nn.Parameter]:
+    """What training updates, by name (stable order: the optimizer state is matched by position on resume).
+
+    Both UNets in full (Difix fine-tunes its UNet fully); the decoder's LoRA and skip convs; the decoder's base
+    weights only when `train_vae_base`. The VAE encoder stays frozen (Difix, paper).
+    """
+    params: Dict[str, torch.nn.Parameter] = {}
+    for name, p in refiner.named_parameters():
+        if name.startswith(("structure_unet.", "appearance_unet.")):
+            params[name] = p
+        elif name.startswith("vae.decoder.") or name.startswith("vae.post_quant_conv."):
+            if "lora_" in name or "skip_conv" in name or train_vae_base:
+                params[name] = p
+    return params
+
+
+def _stream_seed(seed: int, step: int, rank: int, stream: int) -> int:
+    """A seed that depends only on its arguments (Python's hash() of strings differs between processes)."""
+    return ((seed * 1_000_003 + step) * 1_009 + rank) * 4 + stream
+
+
+def find_latest_checkpoint(output_dir: Path) -> Optional[Path]:
+    folders = sorted((Path(output_dir) / "checkpoints").glob("step-*"))
+    folders = [f for f in folders if (f / STATE_FILE).is_file() and (f / REFINER_DIR).is_dir()]
+    return folders[-1] if folders else None
+
+
+class RefinerTrainer:
+    """Owns the refiner, optimizer, loss, data and step; `train()` runs to `config.max_steps`."""
+
+    def __init__(self, config: RefinerTrainConfig, dist_info: Optional[DistInfo] = None) -> None:
+        self.config = config
+        self.dist = dist_info or init_distributed()
+        if config.batch_size % self.dist.world_size:
+            raise TrainConfigError(f"RefinerTrainConfig.batch_size {config.batch_size} is not divisible by the "
+                                   f"{self.dist.world_size} ranks")
+        if config.device is not None:
+            self.device = torch.device(config.device)
+        elif torch.cuda.is_available():
+            self.device = torch.device("cuda", self.dist.local_rank)
+        else:
+            self.device = torch.device("cpu")
+        self.dataset = TripletDataset(config.triplets, "train")
+        try:
+            self.eval_dataset: Optional[TripletDataset] = TripletDataset(config.triplets, "eval")
+        except TripletsError:
+            self.eval_dataset = None
+        self.crop = min(config.crop_size, *self.dataset.min_size)
+        self.step = 0
+        resume = self._resume_path()
+        self.refiner = self._load_refiner(resume)
+        self.params = trainable_parameters(self.refiner, config.train_vae_base)
+        for p in self.params.values():
+            p.requires_grad_(True)
+        self.optimizer = torch.optim.AdamW(list(self.params.values()), lr=config.lr, betas=tuple(config.betas),
+                                           weight_decay=config.weight_decay)
+        if resume is not None:
+            self._load_state(resume)
+        self.loss = RefinerLoss(config.loss).to(self.device)
+        self.module = TrainableRefiner(self.refiner)
+        self.model: torch.nn.Module = self.module
+        if self.dist.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # The appearance UNet's layers after its last attn1 feed nothing (its output is discarded).
+            self.model = DistributedDataParallel(
+                self.module, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=self.refiner.appearance_unet is not None)
+        self.writer = None
+        if self.dist.is_main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(Path(config.output_dir) / "tensorboard"))
+
+    # ------------------------------------------------------------------ set-up
+    def _resume_path(self) -> Optional[Path]:
+        resume = self.config.resume
+        if resume is None:
+            return None
+        if str(resume) == "latest":
+            found = find_latest_checkpoint(self.config.output_dir)
+            if found is None and self.dist.is_main:
+                print(f"dualdiff3d-train-refiner: no checkpoint in {self.config.output_dir}/checkpoints: starting fresh",
+                      file=sys.stderr)
+            return found
+        resume = Path(resume)
+        if not (resume / STATE_FILE).is_file() or not (resume / REFINER_DIR).is_dir():
+            raise TrainConfigError(f"resume={resume}: not a checkpoint folder (expected {STATE_FILE} and {REFINER_DIR}/)")
+        return resume
+
+    def _load_refiner(self, resume: Optional[Path]) -> DualDiffRefiner:
+        cfg = self.config
+        # fp32 master weights (autocast does the bf16 compute); LoRA unmerged so it trains and saves.
+        common = dict(device=self.device, mode=cfg.mode, merge_lora=False, dtype="float32", cuda_graph=False)
+        if resume is not None:
+            return load_refiner(resume / REFINER_DIR, **common)
+        if cfg.init_weights is not None:
+            return load_refiner(cfg.init_weights, base_model=cfg.base_model, **common)
+        return build_refiner(DualDiffConfig(size=cfg.size), seed=cfg.seed, **common)
+
+    def _load_state(self, resume: Path) -> None:
+        state = torch.load(resume / STATE_FILE, map_location=self.device, weights_only=False)
+        if state.get("param_names") != list(self.params):
+            raise TrainConfigError(f"{resume / STATE_FILE}: trained parameters differ from this configuration's "
+                                   "(other mode / train_vae_base?)")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+
+    # ------------------------------------------------------------------ data
+    def _batch(self, step: int) -> Dict[str, torch.Tensor]:
+        """This rank's part of global step `step`'s batch: a function of (seed, step) only -> exact resume."""
+        from torch.utils.data.distributed import DistributedSampler
+
+        cfg, world, rank = self.config, self.dist.world_size, self.dist.rank
+        per_rank = cfg.batch_size // world
+        sampler = DistributedSampler(self.dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
+                                     drop_last=False)
+        per_epoch = max(1, math.ceil(len(sampler) / per_rank))
+        epoch, pos = divmod(step, per_epoch)
+        sampler.set_epoch(epoch)
+        order = list(iter(sampler))
+        while len(order) < (pos + 1) * per_rank:  # fewer triplets than a batch: wrap around
+            order = order + order
+        indices = order[pos * per_rank : (pos + 1) * per_rank]
+        gen = torch.Generator().manual_seed(_stream_seed(cfg.seed, step, rank, 0))
+        out: Dict[str, List[torch.Tensor]] = {"rendered": [], "target": [], "reference": []}
+        for i in indices:
+            item = self.dataset[i]
+            for key in out:
+                image = item[key]
+                h, w = image.shape[-2:]
+                if key == "rendered":
+                    top = int(torch.randint(0, h - self.crop + 1, (1,), generator=gen))
+                    left = int(torch.randint(0, w - self.crop + 1, (1,), generator=gen))
+                # The reference is cropped at the same place when it has the view's size (it does for our triplets).
+                t = min(top, h - self.crop)
+                l = min(left, w - self.crop)
+                out[key].append(image[:, t : t + self.crop, l : l + self.crop])
+        batch = {k: torch.stack(v).to(self.device) for k, v in out.items()}
+        batch["generator"] = gen
+        return batch
+
+    # ------------------------------------------------------------------ steps
+    def _autocast(self):
+        enabled = self.config.mixed_precision and self.device.type == "cuda"
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+    def train_step(self) -> Dict[str, float]:
+        """One optimizer step on the global batch of `self.step`; returns the loss terms (this rank's)."""
+        batch = self._batch(self.step)
+        noise_gen = torch.Generator(device=self.device).manual_seed(
+            _stream_seed(self.config.seed, self.step, self.dist.rank, 1))
+        self.module.train()
+        with self._autocast():
+            refined = self.model(batch["rendered"], batch["reference"], noise_gen)
+        loss, terms = self.loss(refined, batch["target"], self.step, batch["generator"])
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip > 0:
+            terms["grad_norm"] = torch.nn.utils.clip_grad_norm_(list(self.params.values()), self.config.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        out = {"loss": float(loss.detach()), **{k: float(v) for k, v in terms.items()}}
+        self._last = (batch, refined.detach())
+        return out
+
+    def train(self) -> Dict[str, float]:
+        cfg = self.config
+        last: Dict[str, float] = {}
+        start = time.perf_counter()
+        while self.step < cfg.max_steps:
+            last = self.train_step()
+            if self.writer is not None and (self.step % cfg.steps_per_log == 0 or self.step == 1):
+                for k, v in last.items():
+                    self.writer.add_scalar(f"train/{k}", v, self.step)
+                self.writer.add_scalar("train/steps_per_s", self.step / max(time.perf_counter() - start, 1e-9),
+                                       self.step)
+            if cfg.steps_per_image and self.step % cfg.steps_per_image == 0:
+                self.write_sample_grid()
+            if self.step % cfg.steps_per_save == 0 or self.step == cfg.max_steps:
+                self.save_checkpoint()
+        if self.dist.is_main:
+            save_refiner(self.refiner, Path(cfg.output_dir) / "final")
+        if self.writer is not None:
+            self.writer.flush()
+        return last
+
+    @torch.no_grad()
+    def write_sample_grid(self) -> None:
+        """Rows of (rendered | refined | ground truth | reference): the last train batch and up to 4 eval triplets."""
+        if self.writer is None:
+            return
+        from torchvision.utils import make_grid
+
+        batch, refined = self._last
+        rows = [torch.cat([batch["rendered"][i], refined[i].float(), batch["target"][i], batch["reference"][i]], -1)
+                for i in range(min(4, len(refined)))]
+        self.writer.add_image("train/samples", make_grid(torch.stack(rows).clamp(0, 1).cpu(), nrow=1), self.step)
+        if self.eval_dataset is not None:
+            self.module.eval()
+            rows = []
+            for i in range(min(4, len(self.eval_dataset))):
+                item = self.eval_dataset[i]
+                out = self.refiner.refine(item["rendered"][None].to(self.device),
+                                          item["reference"][None].to(self.device), num_samples=1)[0, 0].cpu()
+                rows.append(torch.cat([item["rendered"], out, item["target"], item["reference"]], -1))
+            if rows and len({r.shape for r in rows}) == 1:
+                self.writer.add_image("eval/samples", make_grid(torch.stack(rows).clamp(0, 1), nrow=1), self.step)
+
+    def save_checkpoint(self) -> Optional[Path]:
+        """Rank 0 writes checkpoints/step-N/: refiner/ (save_refiner format) + trainer_state.pt (optimizer, step)."""
+        if not self.dist.is_main:
+            return None
+        folder = Path(self.config.output_dir) / "checkpoints" / f"step-{self.step:07d}"
+        save_refiner(self.refiner, folder / REFINER_DIR)
+        state = {"step": self.step, "optimizer": self.optimizer.state_dict(), "param_names": list(self.params),
+                 "config": json.loads(json.dumps(dataclasses.asdict(self.config), default=str))}
+        tmp = folder / f".{STATE_FILE}.tmp"
+        torch.save(state, tmp)
+        tmp.replace(folder / STATE_FILE)  # the state file marks a complete checkpoint
+        return folder
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Console script `dualdiff3d-train-refiner` (also under `torchrun --nproc-per-node G -m ...`)."""
+    import tyro
+
+    from ..config import RefinerConfigError
+    from ..loading import RefinerWeightsError, RefinerWeightsNotFoundError
+
+    config = tyro.cli(RefinerTrainConfig, args=argv)
+    try:
+        trainer = RefinerTrainer(config)
+        last = trainer.train()
+    except (TrainConfigError, TripletsError, RefinerConfigError, RefinerWeightsError,
+            RefinerWeightsNotFoundError) as err:
+        print(f"dualdiff3d-train-refiner: error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    if trainer.dist.is_main:
+        print(f"dualdiff3d-train-refiner: {trainer.step} steps, last loss {last.get('loss', float('nan')):.4f}; "
+              f"weights in {Path(config.output_dir) / 'final'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

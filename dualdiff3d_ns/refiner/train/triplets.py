@@ -1,0 +1,375 @@
+"""Training triplets for the refiner (paper §Implementation Details): `dualdiff3d-make-triplets`.
+
+For each scene and each view count N (3, 6, 9, 24; fewer when the scene has fewer images), plain sparse-view 3DGS
+(`dualdiff3d-plain`, our nerfstudio method, in-process) is trained on N views; every view outside that run's
+training split is rendered, and stored with its ground truth and its closest training view (position distance +
+viewing-direction angle, `dualdiff3d_ns.rro.psf.closest_training_views`) as a triplet.
+
+On disk: one ``<scene>-<N>views.npz`` per run (uint8 images [M, H, W, 3]: ``rendered``, ``target``, ``reference``;
+float32 ``camera_to_worlds`` [M, 3, 4], ``intrinsics`` [M, 4] (fx, fy, cx, cy), ``reference_camera_to_worlds``;
+int ``view_indices``, ``reference_indices``) and one ``manifest.json`` listing the runs, their splits and which
+triplets are kept out of training for evaluation (whole scenes, see `TripletsConfig.eval_scenes`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+import yaml
+
+MANIFEST_NAME = "manifest.json"
+FORMAT_TAG = "dualdiff3d-triplets"
+FORMAT_VERSION = 1
+ARRAYS = ("rendered", "target", "reference", "camera_to_worlds", "intrinsics", "reference_camera_to_worlds",
+          "view_indices", "reference_indices")
+
+
+class TripletsError(ValueError):
+    """A scene, a triplet file or a manifest cannot be used (the message names it)."""
+
+
+@dataclass
+class TripletsConfig:
+    """Make refiner training triplets from plain sparse-view 3DGS runs (`dualdiff3d-make-triplets`)."""
+
+    scenes: List[Path] = field(default_factory=list)
+    """Scene folders: LLFF (poses_bounds.npy + images/) or Blender/NeRF-synthetic (transforms_*.json)."""
+    procedural_scenes: int = 0
+    """Also generate this many procedural scenes (`dualdiff3d-sample`, seeds 0..K-1) into out_dir/procedural/."""
+    procedural_views: int = 24
+    """Views (images) of each procedural scene."""
+    procedural_size: List[int] = field(default_factory=lambda: [160, 120])
+    """Width, height (px) of the procedural scenes' images."""
+    out_dir: Path = Path("triplets")
+    """Where the .npz files, manifest.json and the 3DGS runs (runs/) go."""
+    view_counts: List[int] = field(default_factory=lambda: [3, 6, 9, 24])
+    """Training-view counts N of the 3DGS runs (paper: 3, 6, 9, 24); counts above what a scene allows are dropped."""
+    iterations: int = 30_000
+    """3DGS iterations per run (paper: 30k)."""
+    eval_scenes: Optional[List[str]] = None
+    """Scene names (folder names) whose triplets are kept out of training; None = the last scene when there are
+    several, else the scene's test views (every 8th image)."""
+    downscale_factor: Optional[int] = None
+    """LLFF: read images_{d}/ (None: images_8/ if present, else images/)."""
+    rasterizer_backend: str = "auto"
+    """`pipeline.model.rasterizer_backend`: auto (gsplat on CUDA), gsplat or torch."""
+    model_overrides: Dict[str, str] = field(default_factory=dict)
+    """Extra dotted TrainerConfig overrides of every run, values in YAML
+    (e.g. --model-overrides pipeline.model.num_random 5000)."""
+    seed: int = 0
+    """machine.seed of the runs."""
+
+
+def scene_kind(scene: Path) -> str:
+    """'llff' or 'blender', from the files the scene folder holds."""
+    if (scene / "poses_bounds.npy").is_file():
+        return "llff"
+    if (scene / "transforms_train.json").is_file():
+        return "blender"
+    raise TripletsError(f"{scene}: not a scene folder (expected poses_bounds.npy or transforms_train.json)")
+
+
+def _dataparser(scene: Path, num_views: int, config: TripletsConfig, num_images: int):
+    from dualdiff3d_ns.data.sparse_split import SparseSplitConfig
+
+    # Every non-test, non-train view becomes a "val" view, so test + val = all held-out views of the run.
+    split = SparseSplitConfig(num_train_views=num_views, num_val_views=max(1, num_images))
+    if scene_kind(scene) == "llff":
+        from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
+
+        return LLFFDataParserConfig(data=scene, downscale_factor=config.downscale_factor, split=split)
+    from dualdiff3d_ns.data.blender_sparse_dataparser import BlenderSparseDataParserConfig
+
+    return BlenderSparseDataParserConfig(data=scene, split=split)
+
+
+def count_images(scene: Path) -> int:
+    if scene_kind(scene) == "llff":
+        return int(np.load(scene / "poses_bounds.npy").shape[0])
+    total = 0
+    for part in ("train", "val", "test"):
+        path = scene / f"transforms_{part}.json"
+        if path.is_file():
+            total += len(json.loads(path.read_text()).get("frames", []))
+    return total
+
+
+def usable_view_counts(num_images: int, view_counts: List[int], test_every: int = 8) -> List[int]:
+    """The requested counts a scene allows: N must leave at least one held-out non-test view or test view."""
+    non_test = num_images - len(range(0, num_images, test_every))
+    return sorted({n for n in view_counts if 1 <= n <= non_test and n < num_images})
+
+
+def _train_run(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path):
+    """Train plain 3DGS on N views in-process; returns the trained pipeline."""
+    from dualdiff3d_ns.method_configs import apply_overrides, build_trainer_config
+
+    trainer_config = build_trainer_config("dualdiff3d-plain")
+    trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images)
+    trainer_config.pipeline.datamanager.data = scene
+    trainer_config.output_dir = run_dir
+    trainer_config.experiment_name = scene.name
+    trainer_config.timestamp = f"{num_views}views"
+    trainer_config.max_num_iterations = config.iterations
+    trainer_config.steps_per_save = config.iterations
+    trainer_config.steps_per_eval_image = trainer_config.steps_per_eval_all_images = 10 ** 9
+    trainer_config.optimizers["means"]["scheduler"].max_steps = config.iterations
+    trainer_config.vis = "tensorboard"
+    trainer_config.machine.seed = config.seed
+    trainer_config.pipeline.model.rasterizer_backend = config.rasterizer_backend
+    overrides = {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in config.model_overrides.items()}
+    apply_overrides(trainer_config, overrides, source="TripletsConfig.model_overrides")
+    trainer = trainer_config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    trainer.train()
+    return trainer.pipeline
+
+
+def _to_uint8(image: torch.Tensor) -> np.ndarray:
+    return (image[..., :3].clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def _intrinsics(cameras) -> np.ndarray:
+    return torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1).float().cpu().numpy()
+
+
+def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray], Dict[str, List[int]]]:
+    """Render every held-out view (test + val splits) of a trained run; pair it with its closest training view."""
+    from nerfstudio.data.datasets.base_dataset import InputDataset
+
+    from dualdiff3d_ns.data.sparse_split import val_is_held_out
+    from dualdiff3d_ns.rro.psf import closest_training_views
+
+    parser = dataparser_config.setup()
+    train_out = parser.get_dataparser_outputs("train")
+    indices = {k: list(v) for k, v in train_out.sparse_split.items() if k in ("train", "val", "test")}
+    held = [("test", parser.get_dataparser_outputs("test"), indices["test"])]
+    if val_is_held_out(indices):
+        held.append(("val", parser.get_dataparser_outputs("val"), indices["val"]))
+    train_set = InputDataset(train_out)
+    train_c2w = train_out.cameras.camera_to_worlds
+    model = pipeline.model
+    model.eval()
+    arrays: Dict[str, list] = {k: [] for k in ARRAYS}
+    device = model.device
+    for _, outputs, view_ids in held:
+        dataset = InputDataset(outputs)
+        closest = closest_training_views(outputs.cameras.camera_to_worlds, train_c2w)
+        for j in range(len(dataset)):
+            camera = outputs.cameras[j : j + 1].to(device)
+            with torch.no_grad():
+                rendered = model.get_outputs_for_camera(camera)["rgb"]
+            ref = int(closest[j])
+            arrays["rendered"].append(_to_uint8(rendered))
+            arrays["target"].append(_to_uint8(dataset.get_image_float32(j)))
+            arrays["reference"].append(_to_uint8(train_set.get_image_float32(ref)))
+            arrays["camera_to_worlds"].append(outputs.cameras.camera_to_worlds[j].float().numpy())
+            arrays["intrinsics"].append(_intrinsics(outputs.cameras[j : j + 1])[0])
+            arrays["reference_camera_to_worlds"].append(train_c2w[ref].float().numpy())
+            arrays["view_indices"].append(view_ids[j])
+            arrays["reference_indices"].append(indices["train"][ref])
+    stacked = {k: np.stack(v) for k, v in arrays.items()}
+    stacked["view_indices"] = stacked["view_indices"].astype(np.int64)
+    stacked["reference_indices"] = stacked["reference_indices"].astype(np.int64)
+    return stacked, indices
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)) / 255.0 ** 2
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+def write_npz(path: Path, arrays: Dict[str, np.ndarray]) -> None:
+    """Atomic compressed .npz write (a crash never leaves half a file that the manifest points at)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    tmp.replace(path)
+
+
+def procedural_scenes(config: TripletsConfig) -> List[Path]:
+    """The procedural scenes of `config` (written once; an existing one is reused)."""
+    from dualdiff3d_ns.data.sample_scene import SampleSceneConfig, write_sample_scene
+
+    width, height = config.procedural_size
+    scenes = []
+    for seed in range(config.procedural_scenes):
+        folder = Path(config.out_dir) / "procedural" / f"procedural-{seed:03d}"
+        if not (folder / "poses_bounds.npy").is_file():
+            write_sample_scene(SampleSceneConfig(out_dir=folder, num_views=config.procedural_views, width=width,
+                                                 height=height, seed=seed, force=True), progress=False)
+        scenes.append(folder)
+    return scenes
+
+
+def make_triplets(config: TripletsConfig) -> Path:
+    """Run every (scene, N) and write the .npz files and manifest.json; returns the manifest path."""
+    out_dir = Path(config.out_dir)
+    scenes = [Path(s) for s in config.scenes] + procedural_scenes(config)
+    if not scenes:
+        raise TripletsError("no scenes given (--scenes and/or --procedural-scenes)")
+    for scene in scenes:
+        if not scene.is_dir():
+            raise TripletsError(f"{scene}: scene folder not found")
+        scene_kind(scene)
+    names = [s.name for s in scenes]
+    if len(set(names)) != len(names):
+        raise TripletsError(f"scene folder names must be unique (they name the triplets): {names}")
+    eval_scenes = config.eval_scenes if config.eval_scenes is not None else (names[-1:] if len(names) > 1 else [])
+    unknown = sorted(set(eval_scenes) - set(names))
+    if unknown:
+        raise TripletsError(f"eval_scenes {unknown} are not among the scenes {names}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for scene in scenes:
+        num_images = count_images(scene)
+        counts = usable_view_counts(num_images, config.view_counts)
+        if not counts:
+            raise TripletsError(f"{scene}: {num_images} images allow none of the view counts {config.view_counts}")
+        for n in counts:
+            dp_config = _dataparser(scene, n, config, num_images)
+            pipeline = _train_run(scene, n, config, num_images, out_dir / "runs")
+            arrays, indices = render_triplets(pipeline, dp_config)
+            if scene.name in eval_scenes:
+                splits = ["eval"] * len(arrays["view_indices"])
+            elif not eval_scenes:  # one scene: its test views (every 8th image) are the evaluation triplets
+                splits = ["eval" if v in indices["test"] else "train" for v in arrays["view_indices"].tolist()]
+            else:
+                splits = ["train"] * len(arrays["view_indices"])
+            entries.append(write_triplets_file(out_dir, scene.name, n, arrays, splits, indices["train"], scene))
+            del pipeline
+    return write_manifest(out_dir, entries, eval_scenes, config.iterations)
+
+
+def write_triplets_file(out_dir: Path, scene: str, num_train_views: int, arrays: Dict[str, np.ndarray],
+                        splits: List[str], train_indices: List[int], scene_path: Optional[Path] = None) -> Dict[str, Any]:
+    """Write `<scene>-<N>views.npz` into out_dir; returns its manifest entry."""
+    missing = [k for k in ARRAYS if k not in arrays]
+    if missing:
+        raise TripletsError(f"triplets of {scene} ({num_train_views} views): missing arrays {missing}")
+    if len(splits) != len(arrays["rendered"]) or set(splits) - {"train", "eval"}:
+        raise TripletsError(f"triplets of {scene}: need one 'train'/'eval' split per triplet, got {splits}")
+    file = f"{scene}-{num_train_views}views.npz"
+    write_npz(Path(out_dir) / file, arrays)
+    return {
+        "scene": scene,
+        "scene_path": str(scene_path) if scene_path is not None else None,
+        "num_train_views": int(num_train_views),
+        "file": file,
+        "num_triplets": int(len(splits)),
+        "image_size": [int(arrays["rendered"].shape[1]), int(arrays["rendered"].shape[2])],
+        "train_indices": [int(i) for i in train_indices],
+        "view_indices": arrays["view_indices"].tolist(),
+        "reference_indices": arrays["reference_indices"].tolist(),
+        "splits": list(splits),
+        "camera_to_worlds": np.asarray(arrays["camera_to_worlds"]).round(6).tolist(),
+        "intrinsics": np.asarray(arrays["intrinsics"]).round(4).tolist(),
+        "psnr_rendered": round(_psnr(arrays["rendered"], arrays["target"]), 3),
+    }
+
+
+def write_manifest(out_dir: Path, entries: List[Dict[str, Any]], eval_scenes: List[str], iterations: int) -> Path:
+    """Write manifest.json atomically; returns its path."""
+    manifest = {"format": FORMAT_TAG, "format_version": FORMAT_VERSION, "eval_scenes": list(eval_scenes),
+                "iterations": int(iterations), "entries": entries}
+    path = Path(out_dir) / MANIFEST_NAME
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+    tmp.replace(path)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- reading
+def read_manifest(path: Path) -> Dict[str, Any]:
+    """The manifest (a manifest.json path or the folder holding it), checked; entries' files must exist."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.is_file():
+        raise TripletsError(f"{path}: triplet manifest not found (run dualdiff3d-make-triplets first)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise TripletsError(f"{path}: not valid JSON ({err})") from None
+    if manifest.get("format") != FORMAT_TAG:
+        raise TripletsError(f"{path}: 'format' is {manifest.get('format')!r}, expected {FORMAT_TAG!r}")
+    for i, entry in enumerate(manifest.get("entries", [])):
+        for key in ("scene", "file", "num_triplets", "splits", "image_size"):
+            if key not in entry:
+                raise TripletsError(f"{path}: entries[{i}] lacks {key!r}")
+        if not (path.parent / entry["file"]).is_file():
+            raise TripletsError(f"{path}: entries[{i}].file {entry['file']} not found in {path.parent}")
+        if len(entry["splits"]) != entry["num_triplets"]:
+            raise TripletsError(f"{path}: entries[{i}]: {len(entry['splits'])} splits for {entry['num_triplets']} triplets")
+    manifest["_root"] = str(path.parent)
+    return manifest
+
+
+class TripletDataset(torch.utils.data.Dataset):
+    """The triplets of one split ("train" / "eval") of a manifest, in memory as uint8.
+
+    Item i: dict of float [3, H, W] tensors in [0, 1] (`rendered`, `target`, `reference`) plus `scene`, `view`.
+    """
+
+    def __init__(self, manifest_path: Path, split: str = "train") -> None:
+        manifest = read_manifest(manifest_path)
+        root = Path(manifest["_root"])
+        self.items: List[Tuple[np.ndarray, np.ndarray, np.ndarray, str, int]] = []
+        for entry in manifest["entries"]:
+            with np.load(root / entry["file"]) as data:
+                missing = [k for k in ("rendered", "target", "reference") if k not in data]
+                if missing:
+                    raise TripletsError(f"{root / entry['file']}: missing arrays {missing}")
+                rendered, target, reference = data["rendered"], data["target"], data["reference"]
+                views = data["view_indices"] if "view_indices" in data else np.arange(len(rendered))
+            for j, s in enumerate(entry["splits"]):
+                if s == split:
+                    self.items.append((rendered[j], target[j], reference[j], entry["scene"], int(views[j])))
+        if not self.items:
+            raise TripletsError(f"{manifest_path}: no {split!r} triplets")
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    @staticmethod
+    def _tensor(image: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+
+    def __getitem__(self, i: int) -> Dict[str, Any]:
+        rendered, target, reference, scene, view = self.items[i]
+        return {"rendered": self._tensor(rendered), "target": self._tensor(target),
+                "reference": self._tensor(reference), "scene": scene, "view": view}
+
+    @property
+    def min_size(self) -> Tuple[int, int]:
+        """Smallest (H, W) over the triplets: the largest crop every item allows."""
+        return (min(it[0].shape[0] for it in self.items), min(it[0].shape[1] for it in self.items))
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Console script `dualdiff3d-make-triplets`."""
+    import tyro
+
+    config = tyro.cli(TripletsConfig, args=argv)
+    try:
+        path = make_triplets(config)
+    except (TripletsError, FileNotFoundError) as err:
+        print(f"dualdiff3d-make-triplets: error: {err}", file=sys.stderr)
+        return 2
+    except ValueError as err:  # DataError / PresetError from the dataparsers and overrides
+        print(f"dualdiff3d-make-triplets: error: {err}", file=sys.stderr)
+        return 2
+    print(f"dualdiff3d-make-triplets: wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

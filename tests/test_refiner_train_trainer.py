@@ -1,0 +1,135 @@
+"""Training the refiner (paper §Implementation Details): a few Adam steps on the tiny model lower the loss, a
+checkpoint resumes at the same step with the same weights, and the training forward is the refiner's own."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from dualdiff3d_ns.refiner import load_refiner
+from dualdiff3d_ns.refiner.testing import tiny_refiner
+from dualdiff3d_ns.refiner.train import (
+    RefinerLossConfig,
+    RefinerTrainConfig,
+    RefinerTrainer,
+    TrainConfigError,
+    refine_for_training,
+    trainable_parameters,
+)
+from dualdiff3d_ns.refiner.train.trainer import main
+from dualdiff3d_ns.refiner.train.triplets import write_manifest, write_triplets_file
+
+torch.set_num_threads(1)
+SIZE = 32
+
+
+def _scene_images(n: int, seed: int) -> torch.Tensor:
+    """Smooth colour patterns [n, 3, S, S] (stand-ins for ground-truth views)."""
+    g = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(n, 3, 4, 4, generator=g)
+    return F.interpolate(coarse, size=(SIZE, SIZE), mode="bicubic", align_corners=False).clamp(0, 1)
+
+
+def _u8(x: torch.Tensor) -> np.ndarray:
+    return (x.permute(0, 2, 3, 1).clamp(0, 1) * 255 + 0.5).to(torch.uint8).numpy()
+
+
+@pytest.fixture()
+def triplet_dir(tmp_path) -> Path:
+    """Two scenes of triplets: degraded = ground truth + noise and blur, reference = a shifted ground truth."""
+    entries = []
+    for k, scene in enumerate(("a", "b")):
+        target = _scene_images(6, seed=k)
+        g = torch.Generator().manual_seed(10 + k)
+        rendered = F.avg_pool2d(target, 3, 1, 1) + 0.15 * torch.randn(target.shape, generator=g)
+        reference = torch.roll(target, shifts=2, dims=-1)
+        m = len(target)
+        arrays = {
+            "rendered": _u8(rendered), "target": _u8(target), "reference": _u8(reference),
+            "camera_to_worlds": np.tile(np.eye(4)[:3], (m, 1, 1)).astype(np.float32),
+            "intrinsics": np.tile([40.0, 40.0, 16.0, 16.0], (m, 1)).astype(np.float32),
+            "reference_camera_to_worlds": np.tile(np.eye(4)[:3], (m, 1, 1)).astype(np.float32),
+            "view_indices": np.arange(m), "reference_indices": np.zeros(m, dtype=np.int64),
+        }
+        splits = ["eval" if scene == "b" else "train"] * m
+        entries.append(write_triplets_file(tmp_path, scene, 3, arrays, splits, [0]))
+    write_manifest(tmp_path, entries, ["b"], iterations=0)
+    return tmp_path
+
+
+def _config(triplet_dir: Path, out: Path, **changes) -> RefinerTrainConfig:
+    settings = dict(triplets=triplet_dir, output_dir=out, size="tiny", lr=1e-3, batch_size=4, crop_size=SIZE,
+                    train_vae_base=True, steps_per_image=0, steps_per_log=1, steps_per_save=1000,
+                    loss=RefinerLossConfig(lambda_lpips=0.0, lambda_gram=0.0))
+    settings.update(changes)
+    return RefinerTrainConfig(**settings)
+
+
+def test_the_training_forward_is_the_refiners_own_one_step_refinement():
+    refiner = tiny_refiner(perturb=True)
+    g = torch.Generator().manual_seed(0)
+    rendered, refs = torch.rand(2, 3, SIZE, SIZE, generator=g), torch.rand(2, 3, SIZE, SIZE, generator=g)
+    trained = refine_for_training(refiner, rendered, refs, torch.Generator().manual_seed(1))
+    inference = refiner.refine(rendered, refs, num_samples=1, generator=torch.Generator().manual_seed(1))[:, 0]
+    torch.testing.assert_close(trained, inference, atol=1e-5, rtol=1e-5)
+    # ... but with gradients reaching both branches (SAA) and the decoder LoRA / skips.
+    params = trainable_parameters(refiner, train_vae_base=False)
+    for p in params.values():
+        p.requires_grad_(True)
+    refine_for_training(refiner, rendered, refs, torch.Generator().manual_seed(1)).mean().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in params.items() if n.startswith("appearance_unet."))
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in params.items() if "lora_B" in n)
+    assert not any(n.startswith("vae.encoder.") for n in params)  # the shared encoder stays frozen
+
+
+def test_a_few_steps_on_the_tiny_model_lower_the_loss(triplet_dir, tmp_path, lpips_weights_dir):
+    trainer = RefinerTrainer(_config(triplet_dir, tmp_path / "run", loss=RefinerLossConfig(), max_steps=6))
+
+    def fixed_loss() -> float:  # the same crops and noise before and after training
+        batch = trainer._batch(0)
+        with torch.no_grad():
+            refined = refine_for_training(trainer.refiner, batch["rendered"], batch["reference"],
+                                          torch.Generator().manual_seed(0))
+            return float(trainer.loss(refined, batch["target"], 0, torch.Generator().manual_seed(0))[0])
+
+    before = fixed_loss()
+    trainer.train()
+    after = fixed_loss()
+    assert trainer.step == 6
+    assert after < 0.8 * before, (before, after)
+    assert (tmp_path / "run" / "final" / "config.json").is_file()
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_training_resumes_from_a_checkpoint_to_the_same_step_and_weights(triplet_dir, tmp_path):
+    straight = RefinerTrainer(_config(triplet_dir, tmp_path / "straight", max_steps=4))
+    straight.train()
+
+    first = RefinerTrainer(_config(triplet_dir, tmp_path / "split", max_steps=2, steps_per_save=2))
+    first.train()
+    checkpoint = tmp_path / "split" / "checkpoints" / "step-0000002"
+    assert (checkpoint / "trainer_state.pt").is_file()
+    # The checkpoint's weights are an ordinary refiner checkpoint (save_refiner format).
+    assert load_refiner(checkpoint / "refiner", device="cpu", merge_lora=False) is not None
+
+    resumed = RefinerTrainer(_config(triplet_dir, tmp_path / "split", max_steps=4, resume=Path("latest")))
+    assert resumed.step == 2
+    resumed.train()
+    assert resumed.step == 4
+    a, b = straight.refiner.state_dict(), resumed.refiner.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_bad_settings_give_one_clear_error(triplet_dir, tmp_path, capsys):
+    with pytest.raises(TrainConfigError, match="batch_size"):
+        _config(triplet_dir, tmp_path, batch_size=0)
+    with pytest.raises(TrainConfigError, match="not a checkpoint folder"):
+        RefinerTrainer(_config(triplet_dir, tmp_path / "r", resume=tmp_path))
+    assert main(["--triplets", str(tmp_path / "missing"), "--output-dir", str(tmp_path / "o")]) == 2
+    assert "triplet manifest not found" in capsys.readouterr().err

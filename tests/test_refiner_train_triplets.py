@@ -1,0 +1,102 @@
+"""Triplet generation (paper §Implementation Details): plain sparse-view 3DGS runs on N views, every held-out view
+rendered and stored with its ground truth and closest training view, listed in a manifest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from dualdiff3d_ns.refiner.train import TripletDataset, TripletsConfig, TripletsError, make_triplets, read_manifest
+from dualdiff3d_ns.refiner.train.triplets import usable_view_counts
+
+torch.set_num_threads(1)
+
+NUM_IMAGES = 10  # test views 0 and 8; 8 others
+
+
+@pytest.fixture(scope="module")
+def triplets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("triplets")
+    # The procedural scene generator (dualdiff3d-sample) provides the scene.
+    config = TripletsConfig(
+        procedural_scenes=1, procedural_views=NUM_IMAGES, procedural_size=[48, 36], out_dir=root / "out", view_counts=[3, 6, 24], iterations=20, rasterizer_backend="torch",
+        downscale_factor=1,
+        model_overrides={"pipeline.model.num_random": "300", "pipeline.model.num_downscales": "0",
+                         "pipeline.model.sh_degree": "0"},
+    )
+    manifest = make_triplets(config)
+    return root / "out" / "procedural" / "procedural-000", manifest
+
+
+def test_view_counts_above_what_the_scene_allows_are_dropped():
+    assert usable_view_counts(NUM_IMAGES, [3, 6, 9, 24]) == [3, 6]
+    assert usable_view_counts(20, [3, 6, 9, 24]) == [3, 6, 9]
+
+
+def test_manifest_lists_one_valid_triplet_file_per_view_count(triplets):
+    scene, manifest_path = triplets
+    manifest = read_manifest(manifest_path)
+    assert manifest["format"] == "dualdiff3d-triplets"
+    entries = manifest["entries"]
+    assert [e["num_train_views"] for e in entries] == [3, 6]
+    for entry in entries:
+        train = set(entry["train_indices"])
+        assert len(train) == entry["num_train_views"]
+        # Held out = every view that run did not train on: all of them, and none of the training views.
+        assert sorted(entry["view_indices"]) == sorted(set(range(NUM_IMAGES)) - train)
+        assert set(entry["reference_indices"]) <= train
+        assert entry["image_size"] == [36, 48]
+        with np.load(manifest_path.parent / entry["file"]) as data:
+            m = entry["num_triplets"]
+            for key in ("rendered", "target", "reference"):
+                assert data[key].dtype == np.uint8 and data[key].shape == (m, 36, 48, 3)
+            assert data["camera_to_worlds"].shape == (m, 3, 4) and data["intrinsics"].shape == (m, 4)
+            np.testing.assert_allclose(data["camera_to_worlds"], np.array(entry["camera_to_worlds"]), atol=1e-5)
+            # Ground truth and reference are the scene's own images (PNG, lossless).
+            names = sorted((scene / "images").iterdir())
+            for j, (view, ref) in enumerate(zip(entry["view_indices"], entry["reference_indices"])):
+                assert np.array_equal(data["target"][j], np.asarray(Image.open(names[view]).convert("RGB")))
+                assert np.array_equal(data["reference"][j], np.asarray(Image.open(names[ref]).convert("RGB")))
+            # A 20-iteration 3DGS is a degraded rendering, not a copy of the ground truth.
+            assert not np.array_equal(data["rendered"], data["target"])
+        # One scene: its test views (every 8th image) are kept out of training.
+        assert [v for v, s in zip(entry["view_indices"], entry["splits"]) if s == "eval"] == [0, 8]
+
+
+def test_closest_training_view_is_the_nearest_camera(triplets):
+    _, manifest_path = triplets
+    entry = read_manifest(manifest_path)["entries"][0]
+    with np.load(manifest_path.parent / entry["file"]) as data:
+        c2w, ref_c2w = data["camera_to_worlds"], data["reference_camera_to_worlds"]
+    # The sample scene's cameras all look forward, so position alone decides; the chosen one is the nearest.
+    poses = np.load(Path(entry["scene_path"]) / "poses_bounds.npy")[:, :15].reshape(-1, 3, 5)[:, :, 3]
+    for view, ref in zip(entry["view_indices"], entry["reference_indices"]):
+        d = np.linalg.norm(poses[entry["train_indices"]] - poses[view], axis=1)
+        assert entry["train_indices"][int(d.argmin())] == ref
+    assert c2w.shape == ref_c2w.shape
+
+
+def test_dataset_reads_the_train_and_eval_triplets(triplets):
+    _, manifest_path = triplets
+    train, evaluation = TripletDataset(manifest_path, "train"), TripletDataset(manifest_path, "eval")
+    assert len(train) == 5 + 2 and len(evaluation) == 2 + 2
+    item = train[0]
+    assert item["rendered"].shape == (3, 36, 48) and 0 <= float(item["target"].min()) <= float(item["target"].max()) <= 1
+    assert {it[4] for it in evaluation.items} == {0, 8}
+
+
+def test_bad_manifests_and_scenes_give_one_clear_error(tmp_path, triplets):
+    with pytest.raises(TripletsError, match="manifest not found"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(TripletsError, match="'format'"):
+        read_manifest(tmp_path)
+    with pytest.raises(TripletsError, match="no scenes given"):
+        make_triplets(TripletsConfig(out_dir=tmp_path / "o"))
+    with pytest.raises(TripletsError, match="not a scene folder"):
+        make_triplets(TripletsConfig(scenes=[tmp_path], out_dir=tmp_path / "o"))
