@@ -133,3 +133,21 @@ def test_bad_settings_give_one_clear_error(triplet_dir, tmp_path, capsys):
         RefinerTrainer(_config(triplet_dir, tmp_path / "r", resume=tmp_path))
     assert main(["--triplets", str(tmp_path / "missing"), "--output-dir", str(tmp_path / "o")]) == 2
     assert "triplet manifest not found" in capsys.readouterr().err
+
+
+def test_training_starts_from_difix_weights_when_given(triplet_dir, tmp_path):
+    from dualdiff3d_ns.refiner.testing import write_tiny_difix_folder
+
+    folder, difix = write_tiny_difix_folder(tmp_path / "difix")
+    trainer = RefinerTrainer(_config(triplet_dir, tmp_path / "run", init_weights=folder, train_vae_base=False))
+    started = trainer.refiner
+    assert started.config.mode == "dualdiff" and not started.vae.lora_merged
+    for name, value in difix.structure_unet.state_dict().items():
+        # Both branches start from the Difix UNet (paper).
+        assert torch.equal(started.structure_unet.state_dict()[name], value), name
+        assert torch.equal(started.appearance_unet.state_dict()[name], value), name
+    lora = {k: v for k, v in difix.vae.state_dict().items() if "lora_" in k or "skip_conv" in k}
+    assert lora and all(torch.equal(started.vae.state_dict()[k], v) for k, v in lora.items())
+    # Only the UNets and the decoder's LoRA / skip convs train when starting from Difix.
+    assert all(n.startswith(("structure_unet.", "appearance_unet.")) or "lora_" in n or "skip_conv" in n
+               for n in trainer.params)
