@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
+from typing import List
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent  # the console scripts of this environment (ns-train, dualdiff3d-sample, ...)
 SHARED = REPO.parent / "shared"
 
 # A private TORCH_HOME so tests prove the offline seeding works from nothing, and never touch the user's cache.
@@ -31,3 +35,37 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture(scope="session")
 def lpips_weights_dir() -> Path:
     return shared_path("weights")
+
+
+@pytest.fixture(scope="module")
+def one_cpu_thread():
+    """Tiny models on 2 shared cores: a second intra-op thread only adds spin-waiting (100x slower under load)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def seeded_generator(seed: int = 0):
+    """A CPU torch.Generator with a fixed seed (reproducible sampling in tests)."""
+    import torch
+
+    return torch.Generator().manual_seed(seed)
+
+
+def run_cli(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
+    """Run a console script; on failure the assertion shows the tail of its output."""
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    return proc
+
+
+@pytest.fixture(scope="session")
+def sample_scene(tmp_path_factory) -> Path:
+    """The embedded sample scene (24 views, 160x120), written once per test session by its console script."""
+    scene = tmp_path_factory.mktemp("sample-scene") / "sample"
+    run_cli([str(BIN / "dualdiff3d-sample"), str(scene)], timeout=300, cwd=scene.parent)
+    assert (scene / "poses_bounds.npy").is_file()
+    return scene

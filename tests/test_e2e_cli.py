@@ -8,7 +8,6 @@ import os
 import shutil
 import socket
 import subprocess
-import sys
 import time
 import urllib.request
 from pathlib import Path
@@ -17,11 +16,10 @@ from typing import List
 import pytest
 import torch
 
-from tests.conftest import shared_path
+from tests.conftest import BIN, run_cli as run, shared_path
 
 pytestmark = pytest.mark.slow
 
-BIN = Path(sys.executable).parent
 TRAIN_ITERS = 300
 # The sample scene is 160x120: train at full resolution with the torch rasterizer, densify early.
 SAMPLE_FLAGS = [
@@ -38,12 +36,6 @@ SAMPLE_FLAGS = [
 
 
 SAMPLE_SPLIT = ["--downscale-factor", "1", "--split.num-train-views", "6"]  # images/ is already 160x120
-
-
-def run(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
-    return proc
 
 
 def ns_train(workdir: Path, data: Path, method: str, iters: int, timestamp: str, extra: List[str], split: List[str]) -> Path:
@@ -65,14 +57,6 @@ def ns_eval(workdir: Path, config: Path, name: str) -> dict:
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("e2e")
-
-
-@pytest.fixture(scope="module")
-def sample_scene(workdir) -> Path:
-    scene = workdir / "sample"
-    run([str(BIN / "dualdiff3d-sample"), str(scene)], timeout=300, cwd=workdir)
-    assert (scene / "poses_bounds.npy").is_file()
-    return scene
 
 
 @pytest.fixture(scope="module")

@@ -18,13 +18,7 @@ from dualdiff3d_ns.refiner.testing import tiny_refiner
 DIM, HEADS, HEAD_DIM = 16, 2, 8
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_cpu_thread():
-    # Tiny models on 2 shared cores: a second intra-op thread only adds spin-waiting (100x slower under load).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")
 
 
 def _attention(seed: int = 0) -> Attention:

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from dualdiff3d_ns.refiner import save_refiner
@@ -10,13 +9,7 @@ from dualdiff3d_ns.refiner.cli import main
 from dualdiff3d_ns.refiner.testing import tiny_refiner
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_cpu_thread():
-    # Tiny models on 2 shared cores: a second intra-op thread only adds spin-waiting (100x slower under load).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")
 
 
 @pytest.fixture(scope="module")

@@ -20,22 +20,13 @@ from dualdiff3d_ns.refiner import (
 from dualdiff3d_ns.refiner.config import SD_TURBO_UNET_CONFIG, SD_TURBO_VAE_CONFIG
 from dualdiff3d_ns.refiner.testing import tiny_refiner, write_tiny_difix_folder, write_tiny_difix_pkl
 from dualdiff3d_ns.refiner.vae import DIFIX_LORA_SUFFIXES, init_kwargs
+from tests.conftest import seeded_generator as _gen
 
 # difix_facts.md §1: Difix's skip convs in the SD VAE.
 DIFIX_SKIP_SHAPES = {1: (512, 512, 1, 1), 2: (512, 256, 1, 1), 3: (512, 128, 1, 1), 4: (256, 128, 1, 1)}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_cpu_thread():
-    # Tiny models on 2 shared cores: a second intra-op thread only adds spin-waiting (100x slower under load).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def _gen(seed: int = 0) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")
 
 
 @pytest.fixture(scope="module")

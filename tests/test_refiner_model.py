@@ -7,19 +7,10 @@ from diffusers import AutoencoderKL
 from dualdiff3d_ns.refiner import DualDiffConfig, RefinerInputError, build_refiner
 from dualdiff3d_ns.refiner.testing import tiny_refiner
 from dualdiff3d_ns.refiner.vae import SkipAutoencoder, init_kwargs
+from tests.conftest import seeded_generator as _gen
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_cpu_thread():
-    # Tiny models on 2 shared cores: a second intra-op thread only adds spin-waiting (100x slower under load).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def _gen(seed: int = 0) -> torch.Generator:
-    return torch.Generator().manual_seed(seed)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,6 @@ mid-RRO checkpoint with the same pool and goes on with the rounds, and ``ns-eval
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 from typing import List
 
@@ -15,9 +12,10 @@ import pytest
 import torch
 import yaml
 
+from tests.conftest import BIN, run_cli as run
+
 pytestmark = pytest.mark.slow
 
-BIN = Path(sys.executable).parent
 ITERS, MID = 100, 50  # rounds at 40, 60, 80; a checkpoint at 50, inside round 0's validation window
 FLAGS = [
     "--vis", "tensorboard", "--logging.steps-per-log", "1",
@@ -41,12 +39,6 @@ FLAGS = [
 DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
 
 
-def run(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
-    return proc
-
-
 def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[str]) -> Path:
     cmd = [str(BIN / "ns-train"), "dualdiff3d", "--data", str(data), "--output-dir", str(workdir / "outputs"),
            "--experiment-name", "rro", "--timestamp", timestamp, "--max-num-iterations", str(iters),
@@ -62,13 +54,6 @@ def checkpoint(run_dir: Path, step: int) -> dict:
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("rro-e2e")
-
-
-@pytest.fixture(scope="module")
-def sample_scene(workdir) -> Path:
-    scene = workdir / "sample"
-    run([str(BIN / "dualdiff3d-sample"), str(scene)], timeout=300, cwd=workdir)
-    return scene
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,8 @@ triplets are kept out of training for evaluation (whole scenes, see `TripletsCon
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
