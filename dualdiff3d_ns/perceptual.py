@@ -93,12 +93,15 @@ def torchvision_state_dict(npz_path: Path, backbone: Backbone) -> Dict[str, torc
 def ensure_backbone(backbone: Backbone, weights_dir: Optional[Path] = None) -> Path:
     """Make sure torchvision finds the ``backbone`` ImageNet weights offline; returns the cache file path.
 
-    An existing cache file is kept (torchvision does not hash-check it). Otherwise it is built from the npz.
+    An existing cache file is kept (torchvision does not hash-check it). Otherwise it is built from the npz, or,
+    when no npz is found, downloaded as torchvision would (online machines only).
     """
     target = hub_checkpoint_path(backbone)
     if target.is_file():
         return target
     npz = find_npz(backbone, weights_dir)
+    if npz is None and _download(backbone, target):  # online machines: torchvision's own file
+        return target
     if npz is None:
         searched = ", ".join(str(p) for p in _candidate_weight_dirs(weights_dir))
         raise MissingWeightsError(
@@ -112,6 +115,21 @@ def ensure_backbone(backbone: Backbone, weights_dir: Optional[Path] = None) -> P
     torch.save(state, tmp)
     os.replace(tmp, target)  # atomic: a concurrent reader never sees half a file
     return target
+
+
+def _download(backbone: Backbone, target: Path) -> bool:
+    """Fetch torchvision's ImageNet weights into the hub cache; False when offline (no traceback, one try)."""
+    import torchvision
+
+    weights = {"alexnet": torchvision.models.AlexNet_Weights, "vgg16": torchvision.models.VGG16_Weights}[backbone]
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        torch.hub.download_url_to_file(weights.IMAGENET1K_V1.url, str(target.with_suffix(".download")), progress=False)
+    except Exception:  # noqa: BLE001 - any network failure means "offline": the caller explains what to provide
+        target.with_suffix(".download").unlink(missing_ok=True)
+        return False
+    os.replace(target.with_suffix(".download"), target)
+    return True
 
 
 def ensure_lpips_backbones(weights_dir: Optional[Path] = None, backbones: Iterable[Backbone] = ("alexnet",)) -> None:
