@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # run as a file (python benchmarks/report.py): im
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     __package__ = "benchmarks"  # noqa: A001 - PEP 366, so the relative imports below work in both cases
 
-from .sparse_view import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, validate_record
+from .sparse_view import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
 PAPER_LLFF: Dict[str, Dict[int, Tuple[float, float, float]]] = {
@@ -69,20 +69,6 @@ class Inputs:
         return Image.open(io.BytesIO(self.images[name])).convert("RGB")
 
 
-def _parse_lines(text: str, where: str) -> List[Dict[str, Any]]:
-    import json
-
-    records = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise BenchmarkError(f"{where}:{number}: not JSON ({err.msg})") from None
-        validate_record(record, where=f"{where}:{number}")
-        records.append(record)
-    return records
 
 
 def load_inputs(paths: Sequence[Path]) -> Inputs:
@@ -99,11 +85,11 @@ def load_inputs(paths: Sequence[Path]) -> Inputs:
                         continue
                     data = tar.extractfile(member).read()
                     if member.name.endswith(".jsonl"):
-                        inputs.records += _parse_lines(data.decode("utf-8"), f"{path}:{member.name}")
+                        inputs.records += parse_records(data.decode("utf-8"), f"{path}:{member.name}")
                     elif member.name.endswith(".png"):
                         inputs.images[member.name] = data
             continue
-        records = _parse_lines(path.read_text(encoding="utf-8"), str(path))
+        records = parse_records(path.read_text(encoding="utf-8"), str(path))
         inputs.records += records
         for record in records:
             for name in (record.get("images") or {}).values():

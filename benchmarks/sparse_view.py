@@ -392,21 +392,26 @@ def validate_record(record: Mapping[str, Any], where: str = "record") -> None:
                 raise BenchmarkError(f"{where}: split.{split} missing")
 
 
-def read_records(path: Path) -> List[Dict[str, Any]]:
-    """Every JSON line of a results file, validated (clear error naming file:line)."""
+def parse_records(text: str, where: str) -> List[Dict[str, Any]]:
+    """Every JSON line of ``text``, validated (clear error naming where:line)."""
     records = []
-    if not path.exists():
-        return records
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         try:
             record = json.loads(line)
         except json.JSONDecodeError as err:
-            raise BenchmarkError(f"{path}:{number}: not JSON ({err.msg})") from None
-        validate_record(record, where=f"{path}:{number}")
+            raise BenchmarkError(f"{where}:{number}: not JSON ({err.msg})") from None
+        validate_record(record, where=f"{where}:{number}")
         records.append(record)
     return records
+
+
+def read_records(path: Path) -> List[Dict[str, Any]]:
+    """Every JSON line of a results file (none if it does not exist yet), validated."""
+    if not path.exists():
+        return []
+    return parse_records(path.read_text(encoding="utf-8"), str(path))
 
 
 def append_record(path: Path, record: Mapping[str, Any]) -> None:
