@@ -13,6 +13,7 @@ import urllib.request
 from pathlib import Path
 from typing import List
 
+import numpy as np
 import pytest
 import torch
 
@@ -119,15 +120,36 @@ def test_viewer_starts_and_answers_http(workdir, trained):
             proc.kill()
 
 
-def test_export_gaussian_splat_writes_every_gaussian(workdir, trained):
+# ns-export skips Gaussians the CUDA rasterizer would skip: opacity below 1/255, i.e. logit below this.
+_EXPORT_MIN_OPACITY_LOGIT = -5.5373
+
+
+def _read_ply_vertices(path: Path) -> "dict[str, np.ndarray]":
+    """Properties of a binary little-endian PLY with float32 vertex properties only (what ns-export writes)."""
+    raw = path.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode().splitlines()
+    assert "format binary_little_endian 1.0" in header
+    count = int(next(line.split()[-1] for line in header if line.startswith("element vertex")))
+    names = [line.split()[-1] for line in header if line.startswith("property float")]
+    assert len(names) == sum(line.startswith("property") for line in header), "non-float property"
+    body = np.frombuffer(raw[end:], dtype="<f4").reshape(count, len(names))
+    return {name: body[:, i] for i, name in enumerate(names)}
+
+
+def test_export_gaussian_splat_writes_every_visible_gaussian(workdir, trained):
     out = workdir / "export"
     run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(trained), "--output-dir", str(out)], timeout=600, cwd=workdir)
-    ply = out / "splat.ply"
-    header = ply.read_bytes().split(b"end_header")[0].decode()
-    count = int(next(line.split()[-1] for line in header.splitlines() if line.startswith("element vertex")))
+    ply = _read_ply_vertices(out / "splat.ply")
     ckpt = sorted((trained.parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
-    means = torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"]["_model.gauss_params.means"]
-    assert count == means.shape[0] > 0
+    params = torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"]
+    means = params["_model.gauss_params.means"].numpy()
+    opacities = params["_model.gauss_params.opacities"].numpy()[:, 0]
+    visible = np.isfinite(means).all(axis=1) & (opacities >= _EXPORT_MIN_OPACITY_LOGIT)
+    assert visible.sum() > 0.5 * len(means), "training left most Gaussians invisible"
+    exported = np.stack([ply["x"], ply["y"], ply["z"]], axis=1)
+    np.testing.assert_array_equal(exported, means[visible].astype(np.float32))
+    np.testing.assert_array_equal(ply["opacity"], opacities[visible].astype(np.float32))
 
 
 def test_short_run_on_real_fern_three_views(workdir, lpips_weights_dir):
