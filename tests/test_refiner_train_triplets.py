@@ -19,17 +19,20 @@ torch.set_num_threads(1)
 NUM_IMAGES = 10  # test views 0 and 8; 8 others
 
 
-@pytest.fixture(scope="module")
-def triplets(tmp_path_factory):
-    root = tmp_path_factory.mktemp("triplets")
+def _config(out_dir: Path, iterations: int = 20) -> TripletsConfig:
     # The procedural scene generator (dualdiff3d-sample) provides the scene.
-    config = TripletsConfig(
-        procedural_scenes=1, procedural_views=NUM_IMAGES, procedural_size=[48, 36], out_dir=root / "out", view_counts=[3, 6, 24], iterations=20, rasterizer_backend="torch",
-        downscale_factor=1,
+    return TripletsConfig(
+        procedural_scenes=1, procedural_views=NUM_IMAGES, procedural_size=[48, 36], out_dir=out_dir,
+        view_counts=[3, 6, 24], iterations=iterations, rasterizer_backend="torch", downscale_factor=1,
         model_overrides={"pipeline.model.num_random": "300", "pipeline.model.num_downscales": "0",
                          "pipeline.model.sh_degree": "0"},
     )
-    manifest = make_triplets(config)
+
+
+@pytest.fixture(scope="module")
+def triplets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("triplets")
+    manifest = make_triplets(_config(root / "out"))
     return root / "out" / "procedural" / "procedural-000", manifest
 
 
@@ -100,3 +103,18 @@ def test_bad_manifests_and_scenes_give_one_clear_error(tmp_path, triplets):
         make_triplets(TripletsConfig(out_dir=tmp_path / "o"))
     with pytest.raises(TripletsError, match="not a scene folder"):
         make_triplets(TripletsConfig(scenes=[tmp_path], out_dir=tmp_path / "o"))
+
+
+def test_a_rerun_reuses_finished_runs_and_rewrites_the_same_manifest(triplets, monkeypatch):
+    scene, manifest_path = triplets
+    before = json.loads(manifest_path.read_text())
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr("dualdiff3d_ns.refiner.train.triplets._train_run", no_training)
+    assert make_triplets(_config(manifest_path.parent)) == manifest_path
+    assert json.loads(manifest_path.read_text()) == before
+    # Other settings (here: iterations) make the stored renders stale: those runs are made again.
+    with pytest.raises(AssertionError, match="trained again"):
+        make_triplets(_config(manifest_path.parent, iterations=21))

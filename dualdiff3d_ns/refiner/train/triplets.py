@@ -9,6 +9,8 @@ On disk: one ``<scene>-<N>views.npz`` per run (uint8 images [M, H, W, 3]: ``rend
 float32 ``camera_to_worlds`` [M, 3, 4], ``intrinsics`` [M, 4] (fx, fy, cx, cy), ``reference_camera_to_worlds``;
 int ``view_indices``, ``reference_indices``) and one ``manifest.json`` listing the runs, their splits and which
 triplets are kept out of training for evaluation (whole scenes, see `TripletsConfig.eval_scenes`).
+The manifest is rewritten after every run, so an interrupted job leaves usable triplets; rerunning the same command
+reuses every finished run's file (made with the same iterations) instead of training it again.
 """
 
 from __future__ import annotations
@@ -139,6 +141,15 @@ def _intrinsics(cameras) -> np.ndarray:
     return torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1).float().cpu().numpy()
 
 
+def _indices(train_outputs) -> Dict[str, List[int]]:
+    return {k: list(v) for k, v in train_outputs.sparse_split.items() if k in ("train", "val", "test")}
+
+
+def split_indices(dataparser_config) -> Dict[str, List[int]]:
+    """Image indices of the run's train / val / test splits (what `render_triplets` also returns)."""
+    return _indices(dataparser_config.setup().get_dataparser_outputs("train"))
+
+
 def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray], Dict[str, List[int]]]:
     """Render every held-out view (test + val splits) of a trained run; pair it with its closest training view."""
     from nerfstudio.data.datasets.base_dataset import InputDataset
@@ -148,7 +159,7 @@ def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray],
 
     parser = dataparser_config.setup()
     train_out = parser.get_dataparser_outputs("train")
-    indices = {k: list(v) for k, v in train_out.sparse_split.items() if k in ("train", "val", "test")}
+    indices = _indices(train_out)
     held = [("test", parser.get_dataparser_outputs("test"), indices["test"])]
     if val_is_held_out(indices):
         held.append(("val", parser.get_dataparser_outputs("val"), indices["val"]))
@@ -234,8 +245,16 @@ def make_triplets(config: TripletsConfig) -> Path:
             raise TripletsError(f"{scene}: {num_images} images allow none of the view counts {config.view_counts}")
         for n in counts:
             dp_config = _dataparser(scene, n, config, num_images)
-            pipeline = _train_run(scene, n, config, num_images, out_dir / "runs")
-            arrays, indices = render_triplets(pipeline, dp_config)
+            arrays = _reusable_triplets(out_dir / triplets_file_name(scene.name, n), config.iterations)
+            if arrays is not None:
+                print(f"dualdiff3d-make-triplets: {scene.name}, {n} views: reusing {triplets_file_name(scene.name, n)}",
+                      flush=True)
+                indices = split_indices(dp_config)
+            else:
+                pipeline = _train_run(scene, n, config, num_images, out_dir / "runs")
+                arrays, indices = render_triplets(pipeline, dp_config)
+                arrays["iterations"] = np.asarray(config.iterations, dtype=np.int64)
+                del pipeline
             if scene.name in eval_scenes:
                 splits = ["eval"] * len(arrays["view_indices"])
             elif not eval_scenes:  # one scene: its test views (every 8th image) are the evaluation triplets
@@ -243,8 +262,27 @@ def make_triplets(config: TripletsConfig) -> Path:
             else:
                 splits = ["train"] * len(arrays["view_indices"])
             entries.append(write_triplets_file(out_dir, scene.name, n, arrays, splits, indices["train"], scene))
-            del pipeline
-    return write_manifest(out_dir, entries, eval_scenes, config.iterations)
+            # After every run: an interrupted job leaves a usable manifest, and a rerun skips the finished runs.
+            manifest = write_manifest(out_dir, entries, eval_scenes, config.iterations)
+    return manifest
+
+
+def triplets_file_name(scene: str, num_train_views: int) -> str:
+    return f"{scene}-{num_train_views}views.npz"
+
+
+def _reusable_triplets(path: Path, iterations: int) -> Optional[Dict[str, np.ndarray]]:
+    """The arrays of a finished run's file when it was made with the same iterations (else None: rerun)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError):
+        return None  # unreadable (e.g. written by a crashed older version): make it again
+    if any(k not in arrays for k in ARRAYS) or int(arrays.get("iterations", -1)) != iterations:
+        return None
+    return arrays
 
 
 def write_triplets_file(out_dir: Path, scene: str, num_train_views: int, arrays: Dict[str, np.ndarray],
@@ -255,7 +293,7 @@ def write_triplets_file(out_dir: Path, scene: str, num_train_views: int, arrays:
         raise TripletsError(f"triplets of {scene} ({num_train_views} views): missing arrays {missing}")
     if len(splits) != len(arrays["rendered"]) or set(splits) - {"train", "eval"}:
         raise TripletsError(f"triplets of {scene}: need one 'train'/'eval' split per triplet, got {splits}")
-    file = f"{scene}-{num_train_views}views.npz"
+    file = triplets_file_name(scene, num_train_views)
     write_npz(Path(out_dir) / file, arrays)
     return {
         "scene": scene,
