@@ -352,13 +352,14 @@ def read_manifest(path: Path) -> Dict[str, Any]:
 class TripletDataset(torch.utils.data.Dataset):
     """The triplets of one split ("train" / "eval") of a manifest, in memory as uint8.
 
-    Item i: dict of float [3, H, W] tensors in [0, 1] (`rendered`, `target`, `reference`) plus `scene`, `view`.
+    Item i: dict of float [3, H, W] tensors in [0, 1] (`rendered`, `target`, `reference`) plus `scene`, `view`
+    (image index in the scene), `num_train_views` (N of the 3DGS run that rendered it) and `index` (= i).
     """
 
     def __init__(self, manifest_path: Path, split: str = "train") -> None:
         manifest = read_manifest(manifest_path)
         root = Path(manifest["_root"])
-        self.items: List[Tuple[np.ndarray, np.ndarray, np.ndarray, str, int]] = []
+        self.items: List[Tuple[np.ndarray, np.ndarray, np.ndarray, str, int, int]] = []
         for entry in manifest["entries"]:
             with np.load(root / entry["file"]) as data:
                 missing = [k for k in ("rendered", "target", "reference") if k not in data]
@@ -368,7 +369,8 @@ class TripletDataset(torch.utils.data.Dataset):
                 views = data["view_indices"] if "view_indices" in data else np.arange(len(rendered))
             for j, s in enumerate(entry["splits"]):
                 if s == split:
-                    self.items.append((rendered[j], target[j], reference[j], entry["scene"], int(views[j])))
+                    self.items.append((rendered[j], target[j], reference[j], entry["scene"], int(views[j]),
+                                       int(entry.get("num_train_views", 0))))
         if not self.items:
             raise TripletsError(f"{manifest_path}: no {split!r} triplets")
 
@@ -380,9 +382,10 @@ class TripletDataset(torch.utils.data.Dataset):
         return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
 
     def __getitem__(self, i: int) -> Dict[str, Any]:
-        rendered, target, reference, scene, view = self.items[i]
+        rendered, target, reference, scene, view, num_train_views = self.items[i]
         return {"rendered": self._tensor(rendered), "target": self._tensor(target),
-                "reference": self._tensor(reference), "scene": scene, "view": view}
+                "reference": self._tensor(reference), "scene": scene, "view": view,
+                "num_train_views": num_train_views, "index": i}
 
     @property
     def min_size(self) -> Tuple[int, int]:
