@@ -215,3 +215,11 @@ def test_git_commit_is_unknown_outside_a_checkout(tmp_path):
     assert sv.git_commit(tmp_path) == ("unknown", None)
     commit, _ = sv.git_commit()
     assert commit == "unknown" or len(commit) == 40
+
+
+def test_harness_and_report_are_console_scripts_run_from_anywhere(tmp_path):
+    from tests.conftest import BIN, run_cli
+
+    for script, usage in (("dualdiff3d-sparse-view", "--data-root"), ("dualdiff3d-report", "inputs")):
+        out = run_cli([str(BIN / script), "--help"], timeout=120, cwd=tmp_path).stdout
+        assert out.startswith(f"usage: {script}") and usage in out
