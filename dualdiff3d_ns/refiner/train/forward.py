@@ -21,6 +21,8 @@ def refine_for_training(
 
     DualDiff-mode: the reference goes through the appearance branch (posterior mean, t, no noise, as in
     `cache_appearance`), whose attn1 inputs feed SAA. Difix-mode: the structure branch alone.
+    `generator` may be a list of B generators, one per view (diffusers' randn_tensor): view i's posterior and
+    forward noise then come from generator i alone, whatever else is in the batch (what data-parallel training needs).
     """
     _check_images("rendered", rendered)
     size, out_hw = refiner._process_hw(rendered), tuple(rendered.shape[-2:])

@@ -3,14 +3,14 @@
 Adam (lr 2e-5, batch 8, 10k iterations: the paper's), loss L2 + LPIPS + 0.1 · Gram, bf16 autocast on CUDA,
 checkpoints in our `save_refiner` format plus optimizer/step state, exact resume, tensorboard curves and sample
 grids. Runs unchanged under `torchrun` (DDP over NCCL on CUDA, gloo on CPU): WORLD_SIZE > 1 starts a process group,
-every rank draws its share of each global step's batch through a DistributedSampler, rank 0 writes.
+every rank takes its contiguous share of each global step's batch, rank 0 writes. Which triplet, crop and noise a
+sample gets depends only on (seed, step, its place in the global batch), so G ranks train exactly as one process.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import sys
 import time
@@ -139,9 +139,12 @@ def trainable_parameters(refiner: DualDiffRefiner, train_vae_base: bool) -> Dict
     return params
 
 
-def _stream_seed(seed: int, step: int, rank: int, stream: int) -> int:
-    """A seed that depends only on its arguments (Python's hash() of strings differs between processes)."""
-    return ((seed * 1_000_003 + step) * 1_009 + rank) * 4 + stream
+def _stream_seed(seed: int, step: int, sample: int, stream: int) -> int:
+    """A seed that depends only on its arguments (Python's hash() of strings differs between processes).
+
+    `sample` is the position in the global batch, never the rank, so the draws do not depend on the world size.
+    """
+    return (((seed * 1_000_003 + step) * 1_000_003 + sample) * 4 + stream) % 2**63
 
 
 def find_latest_checkpoint(output_dir: Path) -> Optional[Path]:
@@ -232,38 +235,43 @@ class RefinerTrainer:
         self.step = int(state["step"])
 
     # ------------------------------------------------------------------ data
-    def _batch(self, step: int) -> Dict[str, torch.Tensor]:
-        """This rank's part of global step `step`'s batch: a function of (seed, step) only -> exact resume."""
-        from torch.utils.data.distributed import DistributedSampler
+    def _global_indices(self, step: int) -> List[int]:
+        """The triplets of global step `step`'s batch: the epochs' shuffles (seed + epoch, as DistributedSampler's)
+        laid end to end, `batch_size` at a time; a function of (seed, step) only -> exact resume, any world size."""
+        n, size = len(self.dataset), self.config.batch_size
+        first, last = step * size, (step + 1) * size
+        order: List[int] = []
+        for epoch in range(first // n, (last - 1) // n + 1):
+            order += torch.randperm(n, generator=torch.Generator().manual_seed(self.config.seed + epoch)).tolist()
+        return order[first % n : first % n + size]
 
-        cfg, world, rank = self.config, self.dist.world_size, self.dist.rank
-        per_rank = cfg.batch_size // world
-        sampler = DistributedSampler(self.dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
-                                     drop_last=False)
-        per_epoch = max(1, math.ceil(len(sampler) / per_rank))
-        epoch, pos = divmod(step, per_epoch)
-        sampler.set_epoch(epoch)
-        order = list(iter(sampler))
-        while len(order) < (pos + 1) * per_rank:  # fewer triplets than a batch: wrap around
-            order = order + order
-        indices = order[pos * per_rank : (pos + 1) * per_rank]
-        gen = torch.Generator().manual_seed(_stream_seed(cfg.seed, step, rank, 0))
+    def _rank_positions(self) -> range:
+        """This rank's positions in the global batch (contiguous: rank r has [r·B/G, (r+1)·B/G))."""
+        per_rank = self.config.batch_size // self.dist.world_size
+        return range(self.dist.rank * per_rank, (self.dist.rank + 1) * per_rank)
+
+    def _batch(self, step: int) -> Dict[str, torch.Tensor]:
+        """This rank's part of global step `step`'s batch, each sample cropped with its own generator.
+
+        Per-sample generators (seeded by the sample's global position, not by the rank) make the crops, and in
+        `train_step` the posterior and forward noise, the same whether one process draws the whole batch or G ranks
+        draw B/G samples each: DDP's averaged gradient is then the single-process one.
+        """
+        indices = self._global_indices(step)
         out: Dict[str, List[torch.Tensor]] = {"rendered": [], "target": [], "reference": []}
-        for i in indices:
-            item = self.dataset[i]
+        for pos in self._rank_positions():
+            item = self.dataset[indices[pos]]
+            gen = torch.Generator().manual_seed(_stream_seed(self.config.seed, step, pos, 0))
+            h, w = item["rendered"].shape[-2:]
+            top = int(torch.randint(0, h - self.crop + 1, (1,), generator=gen))
+            left = int(torch.randint(0, w - self.crop + 1, (1,), generator=gen))
             for key in out:
                 image = item[key]
                 h, w = image.shape[-2:]
-                if key == "rendered":
-                    top = int(torch.randint(0, h - self.crop + 1, (1,), generator=gen))
-                    left = int(torch.randint(0, w - self.crop + 1, (1,), generator=gen))
                 # The reference is cropped at the same place when it has the view's size (it does for our triplets).
-                t = min(top, h - self.crop)
-                l = min(left, w - self.crop)
+                t, l = min(top, h - self.crop), min(left, w - self.crop)
                 out[key].append(image[:, t : t + self.crop, l : l + self.crop])
-        batch = {k: torch.stack(v).to(self.device) for k, v in out.items()}
-        batch["generator"] = gen
-        return batch
+        return {k: torch.stack(v).to(self.device) for k, v in out.items()}
 
     # ------------------------------------------------------------------ steps
     def _autocast(self):
@@ -272,17 +280,22 @@ class RefinerTrainer:
 
     def train_step(self) -> Dict[str, float]:
         """One optimizer step on the global batch of `self.step`; returns the loss terms (this rank's)."""
+        cfg = self.config
         batch = self._batch(self.step)
-        noise_gen = torch.Generator(device=self.device).manual_seed(
-            _stream_seed(self.config.seed, self.step, self.dist.rank, 1))
+        # One noise generator per sample (a list: diffusers' randn_tensor draws row i from generator i), consumed
+        # by the posterior sample and then the forward noise of that sample alone.
+        noise_gens = [torch.Generator(device=self.device).manual_seed(_stream_seed(cfg.seed, self.step, pos, 1))
+                      for pos in self._rank_positions()]
+        # The Gram loss crops the whole batch at one place: one draw per step (stream 2), the same on every rank.
+        loss_gen = torch.Generator().manual_seed(_stream_seed(cfg.seed, self.step, 0, 2))
         self.module.train()
         with self._autocast():
-            refined = self.model(batch["rendered"], batch["reference"], noise_gen)
-        loss, terms = self.loss(refined, batch["target"], self.step, batch["generator"])
+            refined = self.model(batch["rendered"], batch["reference"], noise_gens)
+        loss, terms = self.loss(refined, batch["target"], self.step, loss_gen)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if self.config.grad_clip > 0:
-            terms["grad_norm"] = torch.nn.utils.clip_grad_norm_(list(self.params.values()), self.config.grad_clip)
+        if cfg.grad_clip > 0:
+            terms["grad_norm"] = torch.nn.utils.clip_grad_norm_(list(self.params.values()), cfg.grad_clip)
         self.optimizer.step()
         self.step += 1
         out = {"loss": float(loss.detach()), **{k: float(v) for k, v in terms.items()}}
