@@ -359,6 +359,9 @@ def main(argv=None) -> int:
     p.add_argument("--budget-s", type=float, default=340.0, help="skip what would not fit (compile needs ~150 s)")
     p.add_argument("--compile-s", type=float, default=150.0, help="time to reserve for one torch.compile round")
     p.add_argument("--skip-compile", action="store_true")
+    p.add_argument("--sections", default="ABCED",
+                   help="which sections to run, in the fixed order A B C E D (e.g. 'E' for the main eager table only; "
+                        "'SE' adds the eager stage breakdown): a short GPU window measures what matters first")
     args = p.parse_args(argv)
     args.sizes = [parse_size(s) for s in (args.sizes or ("64x64,63x47" if args.tiny else "512x512,504x378")).split(",")]
     args.warmup = args.warmup if args.warmup is not None else (1 if args.tiny else 3)
@@ -379,16 +382,20 @@ def main(argv=None) -> int:
     wls = {size: Workload(bench, refiner, size) for size in args.sizes}
     first = wls[args.sizes[0]]
 
+    sections = set(args.sections.upper())
     # A: LoRA unmerged (peft layers in the decoder) vs merged.
-    measure(bench, first, "A", "eager, LoRA unmerged", "dualdiff", 3)
-    measure(bench, first, "A", "eager, LoRA unmerged", "difix", 3)
-    refiner.merge_lora()
+    if "A" in sections:
+        measure(bench, first, "A", "eager, LoRA unmerged", "dualdiff", 3)
+        measure(bench, first, "A", "eager, LoRA unmerged", "difix", 3)
+    refiner.merge_lora()  # the refiner's default (DualDiffConfig.merge_lora) for everything below
     refiner.reset_cuda_graphs()
 
-    # B: single variants.
+    # B: single variants (S alone: only the eager stage breakdown).
     results: dict[str, float | None] = {}
     eager_out = None
-    for name, variant in SINGLE_VARIANTS.items():
+    if "S" in sections and "B" not in sections:
+        stage_breakdown(bench, first, "eager")
+    for name, variant in (SINGLE_VARIANTS.items() if "B" in sections else ()):
         if not bench.cuda and NEEDS_CUDA & set(variant):
             bench.record({"section": "B", "variant": name, "label": "", "status": "skipped (needs CUDA)"})
             continue
@@ -405,7 +412,7 @@ def main(argv=None) -> int:
 
     # C: combine what helped.
     combined: dict = {}
-    if eager:
+    if eager and "C" in sections:
         helped = {n: ms for n, ms in results.items() if ms is not None and n != "eager" and ms < 0.97 * eager}
         sdpa = [n for n in helped if "sdpa" in SINGLE_VARIANTS[n]]
         for n in helped:
@@ -422,9 +429,10 @@ def main(argv=None) -> int:
             stage_breakdown(bench, first, "combined")
 
     # E: main table for eager and combined.
-    main_table(bench, wls, "E", "eager", refiner)
-    summarize_targets(bench, "eager")
-    if combined:
+    if "E" in sections:
+        main_table(bench, wls, "E", "eager", refiner)
+        summarize_targets(bench, "eager")
+    if combined and "E" in sections:
         with applied(refiner, combined):
             main_table(bench, wls, "E", "combined", refiner)
         summarize_targets(bench, "combined")
@@ -432,7 +440,9 @@ def main(argv=None) -> int:
     # D: torch.compile on top of combined (irreversible, so last).
     # On the CPU dry run dynamo still traces everything (backend "eager"), which checks for graph breaks.
     compile_kwargs = {} if bench.cuda else {"backend": "eager"}
-    if args.skip_compile or not (bench.cuda or args.tiny):
+    if "D" not in sections:
+        pass
+    elif args.skip_compile or not (bench.cuda or args.tiny):
         bench.record({"section": "D", "variant": "torch.compile", "label": "",
                       "status": "skipped (--skip-compile)" if args.skip_compile else "skipped (needs CUDA)"})
     elif not bench.fits(args.compile_s):
