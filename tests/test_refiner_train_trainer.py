@@ -151,3 +151,48 @@ def test_training_starts_from_difix_weights_when_given(triplet_dir, tmp_path):
     # Only the UNets and the decoder's LoRA / skip convs train when starting from Difix.
     assert all(n.startswith(("structure_unet.", "appearance_unet.")) or "lora_" in n or "skip_conv" in n
                for n in trainer.params)
+
+
+def test_autoencoder_stage_trains_the_vae_alone_and_calibrates_unit_variance_latents(triplet_dir, tmp_path):
+    from dualdiff3d_ns.refiner.train.forward import autoencode_for_training
+
+    trainer = RefinerTrainer(_config(triplet_dir, tmp_path / "ae", stage="autoencoder", max_steps=8, lr=3e-3))
+    assert any(n.startswith("vae.encoder.") for n in trainer.params)
+    assert all(n.startswith("vae.") and "lora_" not in n and "skip_conv" not in n for n in trainer.params)
+    unet = {k: v.clone() for k, v in trainer.refiner.structure_unet.state_dict().items()}
+
+    def reconstruction_error() -> float:
+        images = trainer._batch(0)["target"]
+        with torch.no_grad():
+            recon, _ = autoencode_for_training(trainer.refiner, images, torch.Generator().manual_seed(0))
+        return float(F.mse_loss(recon, images))
+
+    before = reconstruction_error()
+    trainer.train()
+    assert reconstruction_error() < 0.8 * before
+    assert all(torch.equal(v, trainer.refiner.structure_unet.state_dict()[k]) for k, v in unet.items())
+    # The saved autoencoder carries its calibrated scale: scaled latents of the training images have unit std.
+    saved = load_refiner(tmp_path / "ae" / "final", device="cpu", merge_lora=False)
+    scale = saved.vae.scaling_factor
+    assert scale == pytest.approx(trainer.refiner.vae.scaling_factor) and scale != pytest.approx(0.18215)
+    with torch.no_grad():
+        x = saved._to_model_input(torch.stack([trainer.dataset[i]["target"] for i in range(len(trainer.dataset))]),
+                                  (SIZE, SIZE))
+        z = saved.encode(x, keep_skips=False)[0].sample(generator=torch.Generator().manual_seed(5))
+    assert float((z * scale).std()) == pytest.approx(1.0, abs=0.1)
+
+
+def test_a_from_scratch_refiner_starts_by_decoding_its_own_latent(triplet_dir, tmp_path):
+    """Zero-initialised UNet outputs: eps = 0, so x0 = x_t / sqrt(abar_t) and the refiner is its autoencoder."""
+    refiner = RefinerTrainer(_config(triplet_dir, tmp_path / "r", max_steps=1)).refiner
+    assert not refiner.structure_unet.conv_out.weight.any() and not refiner.appearance_unet.conv_out.weight.any()
+    refiner.config.noise_strength = 0.0
+    g = torch.Generator().manual_seed(0)
+    rendered, refs = torch.rand(2, 3, SIZE, SIZE, generator=g), torch.rand(2, 3, SIZE, SIZE, generator=g)
+    out = refiner.refine(rendered, refs, num_samples=1, generator=torch.Generator().manual_seed(1))[:, 0]
+    with torch.no_grad():
+        posterior, skips = refiner.encode(refiner._to_model_input(rendered, (SIZE, SIZE)))
+        z = posterior.sample(generator=torch.Generator().manual_seed(1))
+        abar = refiner.scheduler.alphas_cumprod[refiner.config.timestep]
+        decoded = refiner.vae.decode(z / abar.sqrt(), skips)
+    torch.testing.assert_close(out, (decoded.clamp(-1, 1) + 1) / 2, atol=1e-5, rtol=1e-5)

@@ -93,8 +93,34 @@ TINY_VAE_CONFIG: dict[str, Any] = {
     "sample_size": 32,
 }
 
+# The shipped default refiner (issue 6): SD-Turbo's block types at CPU-trainable widths, ~1.9 M params per UNet.
+# Three UNet levels (attention at the two finest, as SD's three of four), one layer per block; a 4x VAE keeps
+# the latent of a 160x120 view at 40x30 so SAA attends over enough tokens to copy reference detail.
+SMALL_UNET_CONFIG: dict[str, Any] = {
+    **SD_TURBO_UNET_CONFIG,
+    "sample_size": 32,
+    "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+    "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"],
+    "block_out_channels": [32, 64, 64],
+    "layers_per_block": 1,
+    "norm_num_groups": 16,
+    "cross_attention_dim": 64,
+    "attention_head_dim": [2, 4, 4],
+}
+
+SMALL_VAE_CONFIG: dict[str, Any] = {
+    **SD_TURBO_VAE_CONFIG,
+    "down_block_types": ["DownEncoderBlock2D"] * 3,
+    "up_block_types": ["UpDecoderBlock2D"] * 3,
+    "block_out_channels": [32, 64, 64],
+    "layers_per_block": 1,
+    "norm_num_groups": 16,
+    "sample_size": 128,
+}
+
 SIZE_PRESETS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "sd-turbo": (SD_TURBO_UNET_CONFIG, SD_TURBO_VAE_CONFIG),
+    "small": (SMALL_UNET_CONFIG, SMALL_VAE_CONFIG),
     "tiny": (TINY_UNET_CONFIG, TINY_VAE_CONFIG),
 }
 
@@ -138,7 +164,8 @@ class DualDiffConfig:
     prompt: str = "remove degradation"
     """Fixed text prompt; its CLIP embedding is computed once when converting weights and stored."""
     size: str = "sd-turbo"
-    """Layout preset for unet_config/vae_config left as None: "sd-turbo" (866 M + 84 M params) or "tiny"."""
+    """Layout preset for unet_config/vae_config left as None: "sd-turbo" (866 M + 84 M params), "small" (the shipped
+    default's, ~1.9 M per UNet + 0.95 M VAE) or "tiny" (tests)."""
     unet_config: dict[str, Any] | None = None
     """diffusers UNet2DConditionModel config (both branches); None = the size preset's."""
     vae_config: dict[str, Any] | None = None

@@ -56,3 +56,28 @@ class TrainableRefiner(nn.Module):
 
     def forward(self, rendered: torch.Tensor, refs: torch.Tensor | None, generator=None) -> torch.Tensor:
         return refine_for_training(self.refiner, rendered, refs, generator)
+
+
+def autoencode_for_training(refiner: DualDiffRefiner, images: torch.Tensor, generator=None):
+    """The VAE alone, with gradients: images [B,3,H,W] in [0, 1] -> (reconstruction [B,3,H,W] in [0, 1], mean KL).
+
+    Encoder -> posterior sample -> decoder without skips (they are the refiner's, trained later): the autoencoder
+    stage of a from-scratch refiner (see RefinerTrainConfig.stage).
+    """
+    _check_images("images", images)
+    size = tuple(images.shape[-2:])
+    x = refiner._to_model_input(images, size)
+    posterior, _ = refiner.encode(x, keep_skips=False)
+    decoded = refiner.vae.decode(posterior.sample(generator=generator).to(refiner.dtype), None)
+    return refiner._to_images(decoded, size, size), posterior.kl().mean()
+
+
+class TrainableAutoencoder(nn.Module):
+    """The refiner's VAE as one module whose forward is `autoencode_for_training` (what DDP wraps)."""
+
+    def __init__(self, refiner: DualDiffRefiner) -> None:
+        super().__init__()
+        self.refiner = refiner
+
+    def forward(self, images: torch.Tensor, generator=None):
+        return autoencode_for_training(self.refiner, images, generator)

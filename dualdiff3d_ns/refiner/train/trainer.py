@@ -23,7 +23,7 @@ import torch.distributed as dist
 
 from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
 from ..model import DualDiffRefiner
-from .forward import TrainableRefiner
+from .forward import TrainableAutoencoder, TrainableRefiner
 from .losses import RefinerLoss, RefinerLossConfig
 from .triplets import TripletDataset, TripletsError
 
@@ -46,8 +46,19 @@ class RefinerTrainConfig:
     init_weights: Optional[Path] = None
     """Start from these weights (Difix folder / .pkl / our checkpoint, as load_refiner reads them; paper: Difix);
     None = a random-weight refiner of `size` (from scratch)."""
-    size: Literal["sd-turbo", "tiny"] = "sd-turbo"
-    """Layout of a from-scratch refiner (ignored with init_weights)."""
+    size: Literal["sd-turbo", "small", "tiny"] = "sd-turbo"
+    """Layout of a from-scratch refiner (ignored with init_weights): "small" is the shipped default's."""
+    stage: Literal["refiner", "autoencoder"] = "refiner"
+    """"refiner": the paper's training (UNets, decoder LoRA + skips; encoder frozen). "autoencoder": the VAE alone
+    as an image autoencoder (encoder + decoder base, no skips) on the triplets' ground truth and renders, then its
+    latent scaling factor calibrated to unit std (as SD's 0.18215 was): for a from-scratch layout this stands in
+    for SD's pretrained VAE; pass its final/ as init_weights of the refiner stage."""
+    zero_init_unet_out: bool = True
+    """From scratch: zero both UNets' output convs, so the untrained refiner predicts eps = 0 and decodes its own
+    input latent (x0 = x_t / sqrt(abar_t)): training starts near the autoencoder, not from noise (the zero-conv
+    idea of ControlNet and of Difix's skips). No effect with init_weights."""
+    kl_weight: float = 1e-6
+    """Autoencoder stage: weight of the posterior's KL divergence to N(0, I) (SD's VAE: 1e-6)."""
     mode: Literal["dualdiff", "difix"] = "dualdiff"
     """Train both branches with SAA (dualdiff) or the structure branch alone (difix, ablation)."""
     base_model: Optional[Path] = None
@@ -123,15 +134,20 @@ def init_distributed() -> DistInfo:
 
 
 # ---------------------------------------------------------------------------------------------- trainer
-def trainable_parameters(refiner: DualDiffRefiner, train_vae_base: bool) -> Dict[str, torch.nn.Parameter]:
+def trainable_parameters(refiner: DualDiffRefiner, train_vae_base: bool,
+                         stage: str = "refiner") -> Dict[str, torch.nn.Parameter]:
     """What training updates, by name (stable order: the optimizer state is matched by position on resume).
 
-    Both UNets in full (Difix fine-tunes its UNet fully); the decoder's LoRA and skip convs; the decoder's base
-    weights only when `train_vae_base`. The VAE encoder stays frozen (Difix, paper).
+    Refiner stage: both UNets in full (Difix fine-tunes its UNet fully); the decoder's LoRA and skip convs; the
+    decoder's base weights only when `train_vae_base`. The VAE encoder stays frozen (Difix, paper).
+    Autoencoder stage: the VAE's base weights (encoder, quant convs, decoder), not its LoRA or skip convs.
     """
     params: Dict[str, torch.nn.Parameter] = {}
     for name, p in refiner.named_parameters():
-        if name.startswith(("structure_unet.", "appearance_unet.")):
+        if stage == "autoencoder":
+            if name.startswith("vae.") and "lora_" not in name and "skip_conv" not in name:
+                params[name] = p
+        elif name.startswith(("structure_unet.", "appearance_unet.")):
             params[name] = p
         elif name.startswith("vae.decoder.") or name.startswith("vae.post_quant_conv."):
             if "lora_" in name or "skip_conv" in name or train_vae_base:
@@ -177,7 +193,7 @@ class RefinerTrainer:
         self.step = 0
         resume = self._resume_path()
         self.refiner = self._load_refiner(resume)
-        self.params = trainable_parameters(self.refiner, config.train_vae_base)
+        self.params = trainable_parameters(self.refiner, config.train_vae_base, config.stage)
         for p in self.params.values():
             p.requires_grad_(True)
         self.optimizer = torch.optim.AdamW(list(self.params.values()), lr=config.lr, betas=tuple(config.betas),
@@ -185,7 +201,7 @@ class RefinerTrainer:
         if resume is not None:
             self._load_state(resume)
         self.loss = RefinerLoss(config.loss).to(self.device)
-        self.module = TrainableRefiner(self.refiner)
+        self.module = TrainableAutoencoder(self.refiner) if config.stage == "autoencoder" else TrainableRefiner(self.refiner)
         self.model: torch.nn.Module = self.module
         if self.dist.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -193,7 +209,7 @@ class RefinerTrainer:
             # The appearance UNet's layers after its last attn1 feed nothing (its output is discarded).
             self.model = DistributedDataParallel(
                 self.module, device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=self.refiner.appearance_unet is not None)
+                find_unused_parameters=self.refiner.appearance_unet is not None and config.stage == "refiner")
         self.writer = None
         if self.dist.is_main:
             from torch.utils.tensorboard import SummaryWriter
@@ -224,7 +240,13 @@ class RefinerTrainer:
             return load_refiner(resume / REFINER_DIR, **common)
         if cfg.init_weights is not None:
             return load_refiner(cfg.init_weights, base_model=cfg.base_model, **common)
-        return build_refiner(DualDiffConfig(size=cfg.size), seed=cfg.seed, **common)
+        refiner = build_refiner(DualDiffConfig(size=cfg.size), seed=cfg.seed, **common)
+        if cfg.zero_init_unet_out:
+            for unet in (refiner.structure_unet, refiner.appearance_unet):
+                if unet is not None:
+                    torch.nn.init.zeros_(unet.conv_out.weight)
+                    torch.nn.init.zeros_(unet.conv_out.bias)
+        return refiner
 
     def _load_state(self, resume: Path) -> None:
         state = torch.load(resume / STATE_FILE, map_location=self.device, weights_only=False)
@@ -289,9 +311,20 @@ class RefinerTrainer:
         # The Gram loss crops the whole batch at one place: one draw per step (stream 2), the same on every rank.
         loss_gen = torch.Generator().manual_seed(_stream_seed(cfg.seed, self.step, 0, 2))
         self.module.train()
-        with self._autocast():
-            refined = self.model(batch["rendered"], batch["reference"], noise_gens)
-        loss, terms = self.loss(refined, batch["target"], self.step, loss_gen)
+        if cfg.stage == "autoencoder":
+            # Ground truth at even global positions, renders at odd ones: the encoder must serve both.
+            target = torch.stack([batch["target" if pos % 2 == 0 else "rendered"][i]
+                                  for i, pos in enumerate(self._rank_positions())])
+            with self._autocast():
+                refined, kl = self.model(target, noise_gens)
+            loss, terms = self.loss(refined, target, self.step, loss_gen)
+            terms["kl"] = kl.detach()
+            loss = loss + cfg.kl_weight * kl
+        else:
+            target = batch["target"]
+            with self._autocast():
+                refined = self.model(batch["rendered"], batch["reference"], noise_gens)
+            loss, terms = self.loss(refined, target, self.step, loss_gen)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
@@ -299,29 +332,56 @@ class RefinerTrainer:
         self.optimizer.step()
         self.step += 1
         out = {"loss": float(loss.detach()), **{k: float(v) for k, v in terms.items()}}
-        self._last = (batch, refined.detach())
+        self._last = (batch, refined.detach(), target)
         return out
 
     def train(self) -> Dict[str, float]:
         cfg = self.config
         last: Dict[str, float] = {}
         start = time.perf_counter()
+        first_step = self.step
         while self.step < cfg.max_steps:
             last = self.train_step()
             if self.writer is not None and (self.step % cfg.steps_per_log == 0 or self.step == 1):
+                rate = (self.step - first_step) / max(time.perf_counter() - start, 1e-9)
                 for k, v in last.items():
                     self.writer.add_scalar(f"train/{k}", v, self.step)
-                self.writer.add_scalar("train/steps_per_s", self.step / max(time.perf_counter() - start, 1e-9),
-                                       self.step)
+                self.writer.add_scalar("train/steps_per_s", rate, self.step)
+                terms = " ".join(f"{k} {v:.4f}" for k, v in last.items() if k != "grad_norm")
+                print(f"[{cfg.stage} {self.step}/{cfg.max_steps}] {terms} | {rate:.2f} steps/s, "
+                      f"ETA {(cfg.max_steps - self.step) / max(rate, 1e-9) / 60:.1f} min", flush=True)
             if cfg.steps_per_image and self.step % cfg.steps_per_image == 0:
                 self.write_sample_grid()
             if self.step % cfg.steps_per_save == 0 or self.step == cfg.max_steps:
                 self.save_checkpoint()
+        if cfg.stage == "autoencoder":
+            self.calibrate_latent_scale()
         if self.dist.is_main:
             save_refiner(self.refiner, Path(cfg.output_dir) / "final")
         if self.writer is not None:
             self.writer.flush()
         return last
+
+    @torch.no_grad()
+    def calibrate_latent_scale(self, max_items: int = 64) -> float:
+        """Set the VAE's scaling factor to 1 / std of its latents (posterior samples) over training images.
+
+        SD's 0.18215 was measured the same way; unit-variance latents keep the forward noise at its intended
+        strength. Every rank computes it on the same images (no communication needed). Returns the factor.
+        """
+        refiner = self.refiner
+        gen = torch.Generator(device=self.device).manual_seed(_stream_seed(self.config.seed, self.step, 0, 3))
+        latents = []
+        for i in range(min(max_items, len(self.dataset))):
+            x = refiner._to_model_input(self.dataset[i]["target"][None], tuple(self.dataset[i]["target"].shape[-2:]))
+            posterior, _ = refiner.encode(x, keep_skips=False)
+            latents.append(posterior.sample(generator=gen).float().flatten())
+        scale = float(1.0 / torch.cat(latents).std().clamp_min(1e-6))
+        refiner.vae.scaling_factor = scale
+        refiner.config.vae_config = {**refiner.config.vae_layout, "scaling_factor": scale}
+        if self.dist.is_main:
+            print(f"[autoencoder] latent scaling factor calibrated to {scale:.5f} (1 / latent std)", flush=True)
+        return scale
 
     @torch.no_grad()
     def write_sample_grid(self) -> None:
@@ -330,11 +390,14 @@ class RefinerTrainer:
             return
         from torchvision.utils import make_grid
 
-        batch, refined = self._last
-        rows = [torch.cat([batch["rendered"][i], refined[i].float(), batch["target"][i], batch["reference"][i]], -1)
-                for i in range(min(4, len(refined)))]
+        batch, refined, target = self._last
+        if self.config.stage == "autoencoder":  # input | reconstruction
+            rows = [torch.cat([target[i], refined[i].float()], -1) for i in range(min(4, len(refined)))]
+        else:
+            rows = [torch.cat([batch["rendered"][i], refined[i].float(), batch["target"][i], batch["reference"][i]], -1)
+                    for i in range(min(4, len(refined)))]
         self.writer.add_image("train/samples", make_grid(torch.stack(rows).clamp(0, 1).cpu(), nrow=1), self.step)
-        if self.eval_dataset is not None:
+        if self.eval_dataset is not None and self.config.stage == "refiner":
             self.module.eval()
             rows = []
             for i in range(min(4, len(self.eval_dataset))):
