@@ -162,9 +162,28 @@ def test_offline_hub_id_fails_with_download_instructions():
         load_refiner("nvidia/difix_ref", device="cpu", local_files_only=True)
 
 
-def test_no_path_builds_a_tiny_random_refiner_with_a_warning():
+def test_without_shipped_weights_no_path_builds_a_tiny_random_refiner_with_a_warning(tmp_path, monkeypatch):
+    monkeypatch.setattr("dualdiff3d_ns.refiner.loading.DEFAULT_WEIGHTS_DIR", tmp_path / "none")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         refiner = load_refiner(None, device="cpu")
     assert any("TINY RANDOM-WEIGHT" in str(w.message) for w in caught)
     assert list(refiner.structure_unet.config.block_out_channels) == [32, 64]
+
+
+def test_the_shipped_default_loads_and_refines_one_image():
+    from dualdiff3d_ns.refiner.loading import DEFAULT_WEIGHTS_DIR
+
+    files = sorted(p.name for p in DEFAULT_WEIGHTS_DIR.iterdir())
+    assert files == ["config.json", "model.safetensors"]
+    assert (DEFAULT_WEIGHTS_DIR / "model.safetensors").stat().st_size <= 25 * 2**20
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "random-weight" fallback warning
+        refiner = load_refiner(None, device="cpu")
+    assert refiner.config.mode == "dualdiff" and refiner.appearance_unet is not None
+    assert list(refiner.structure_unet.config.block_out_channels) == [32, 64, 64]  # the "small" layout
+    # Trained, not a fresh build: the UNet's zero-initialised output conv has learned weights.
+    assert refiner.structure_unet.conv_out.weight.abs().sum() > 0
+    image = torch.rand(1, 3, 45, 61, generator=torch.Generator().manual_seed(0))
+    out = refiner.refine(image, image, num_samples=2, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (1, 2, 3, 45, 61) and torch.isfinite(out).all() and 0 <= float(out.min()) <= float(out.max()) <= 1

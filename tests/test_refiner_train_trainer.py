@@ -180,6 +180,12 @@ def test_autoencoder_stage_trains_the_vae_alone_and_calibrates_unit_variance_lat
                                   (SIZE, SIZE))
         z = saved.encode(x, keep_skips=False)[0].sample(generator=torch.Generator().manual_seed(5))
     assert float((z * scale).std()) == pytest.approx(1.0, abs=0.1)
+    # The stage trained the decoder on the untrained refiner's own one-step path: refining = autoencoding.
+    images = trainer._batch(0)["target"]
+    with torch.no_grad():
+        recon, _ = autoencode_for_training(saved, images, torch.Generator().manual_seed(3))
+    refined = saved.refine(images, images, num_samples=1, generator=torch.Generator().manual_seed(3))[:, 0]
+    torch.testing.assert_close(refined, recon, atol=1e-5, rtol=1e-5)
 
 
 def test_a_from_scratch_refiner_starts_by_decoding_its_own_latent(triplet_dir, tmp_path):

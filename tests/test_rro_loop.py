@@ -6,7 +6,6 @@ the scene or the pool."""
 from __future__ import annotations
 
 import math
-import warnings
 
 import pytest
 import torch
@@ -58,13 +57,11 @@ _REFINERS = {}
 
 
 def _tiny_refiner(device):
-    """The package's tiny random-weight refiner (built once per session: importing diffusers dominates)."""
+    """A tiny random-weight refiner (built once per session: importing diffusers dominates)."""
     if str(device) not in _REFINERS:
-        from dualdiff3d_ns.refiner import load_refiner
+        from dualdiff3d_ns.refiner import DualDiffConfig, build_refiner
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "tiny random-weight refiner" warning: that is what the tests want
-            _REFINERS[str(device)] = load_refiner(None, device=device, mode="dualdiff")
+        _REFINERS[str(device)] = build_refiner(DualDiffConfig(size="tiny", mode="dualdiff"), device=device)
     return _REFINERS[str(device)]
 
 

@@ -61,14 +61,20 @@ class TrainableRefiner(nn.Module):
 def autoencode_for_training(refiner: DualDiffRefiner, images: torch.Tensor, generator=None):
     """The VAE alone, with gradients: images [B,3,H,W] in [0, 1] -> (reconstruction [B,3,H,W] in [0, 1], mean KL).
 
-    Encoder -> posterior sample -> decoder without skips (they are the refiner's, trained later): the autoencoder
-    stage of a from-scratch refiner (see RefinerTrainConfig.stage).
+    The autoencoder stage of a from-scratch refiner (see RefinerTrainConfig.stage). The latent goes the refiner's
+    own one-step path with a zero-initialised UNet (eps = 0): posterior sample, forward noise, x0 = x_t / sqrt(abar_t),
+    decoder without skips (they are trained later). So the decoder learns to decode exactly what the untrained
+    refiner hands it, and the refiner stage starts at the autoencoder's quality instead of a latent scaled by
+    1 / sqrt(abar_t) (about 1.09 at t = 199).
     """
     _check_images("images", images)
     size = tuple(images.shape[-2:])
     x = refiner._to_model_input(images, size)
     posterior, _ = refiner.encode(x, keep_skips=False)
-    decoded = refiner.vae.decode(posterior.sample(generator=generator).to(refiner.dtype), None)
+    latents = refiner.add_noise(refiner.sample_latents(posterior, 1, generator), generator)
+    x0 = refiner.scheduler.step(torch.zeros_like(latents), refiner.config.timestep, latents).pred_original_sample
+    x0 = x0 / refiner.vae.scaling_factor + refiner.vae.shift_factor
+    decoded = refiner.vae.decode(refiner._memory_format(x0.to(refiner.dtype)), None)
     return refiner._to_images(decoded, size, size), posterior.kl().mean()
 
 
