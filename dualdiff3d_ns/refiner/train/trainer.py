@@ -65,6 +65,10 @@ class RefinerTrainConfig:
     """sd-turbo folder, needed when init_weights is a Difix training .pkl."""
     lr: float = 2e-5
     """Adam learning rate (paper 2e-5, constant)."""
+    skip_lr_scale: float = 1.0
+    """Learning-rate multiplier of the decoder's skip convs. They start at zero and Adam moves a weight by about lr
+    per step, so at a fine-tuning lr they stay near zero for thousands of steps (Difix trains 10k); from scratch,
+    with few steps, a larger rate lets the render's detail reach the decoder."""
     weight_decay: float = 0.0
     """Decoupled weight decay of AdamW (paper: plain Adam = 0; Difix: 1e-2)."""
     betas: List[float] = field(default_factory=lambda: [0.9, 0.999])
@@ -102,8 +106,9 @@ class RefinerTrainConfig:
         for name in ("batch_size", "max_steps", "crop_size", "steps_per_save", "steps_per_log"):
             if getattr(self, name) < 1:
                 raise TrainConfigError(f"RefinerTrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0:
-            raise TrainConfigError(f"RefinerTrainConfig.lr must be > 0, got {self.lr}")
+        if self.lr <= 0 or self.skip_lr_scale <= 0:
+            raise TrainConfigError(f"RefinerTrainConfig.lr and skip_lr_scale must be > 0, got {self.lr}, "
+                                   f"{self.skip_lr_scale}")
 
 
 # ---------------------------------------------------------------------------------------------- distributed
@@ -196,7 +201,10 @@ class RefinerTrainer:
         self.params = trainable_parameters(self.refiner, config.train_vae_base, config.stage)
         for p in self.params.values():
             p.requires_grad_(True)
-        self.optimizer = torch.optim.AdamW(list(self.params.values()), lr=config.lr, betas=tuple(config.betas),
+        skips = [p for n, p in self.params.items() if "skip_conv" in n]
+        others = [p for n, p in self.params.items() if "skip_conv" not in n]
+        groups = [{"params": others}] + ([{"params": skips, "lr": config.lr * config.skip_lr_scale}] if skips else [])
+        self.optimizer = torch.optim.AdamW(groups, lr=config.lr, betas=tuple(config.betas),
                                            weight_decay=config.weight_decay)
         if resume is not None:
             self._load_state(resume)
