@@ -30,8 +30,9 @@ FLAGS = [
     "--pipeline.datamanager.rro.refine-start", "40", "--pipeline.datamanager.rro.refine-every", "20",
     "--pipeline.datamanager.rro.validate-every", "5", "--pipeline.datamanager.rro.psf.num-candidates", "3",
     "--pipeline.datamanager.rro.num-refine-samples", "2",
-    # The tiny refiner has random weights: CDW rightly distrusts it (mean M ~ 0.3), so the filters are loosened
-    # here to let views into the pool and exercise the confidence-weighted loss.
+    # No refiner weights given: the shipped small refiner, which does not beat the renders it refines (docs/refiner.md);
+    # CDW distrusts such views, so the filters are loosened here to let views into the pool and exercise the
+    # confidence-weighted loss.
     "--pipeline.datamanager.rro.cdw.pixel-threshold", "0.1",
     "--pipeline.datamanager.rro.cdw.min-mean-confidence", "0.1",
     "--pipeline.datamanager.rro.cdw.min-kept-fraction", "0.1",

@@ -504,8 +504,8 @@ def load_refiner(
     """Load a refiner from our checkpoint, a Difix folder / .pkl / hub id, or (None) the default weights.
 
     `mode` and `overrides` replace DualDiffConfig fields. With path=None the package default checkpoint
-    (`dualdiff3d_ns/refiner/weights/default/`) is loaded if present; until one ships, a tiny random-weight
-    refiner is built with a warning.
+    (`dualdiff3d_ns/refiner/weights/default/`, the shipped small DualDiff, docs/refiner.md) is loaded; if that
+    folder is missing (e.g. removed from an install), a tiny random-weight refiner is built with a warning.
     """
     if mode is not None:
         overrides["mode"] = mode
@@ -514,7 +514,7 @@ def load_refiner(
         if _is_our_checkpoint(DEFAULT_WEIGHTS_DIR):
             return _load_ours(DEFAULT_WEIGHTS_DIR, device, overrides)
         warnings.warn(
-            f"no default DualDiff weights in {DEFAULT_WEIGHTS_DIR} yet: building a TINY RANDOM-WEIGHT refiner "
+            f"no default DualDiff weights in {DEFAULT_WEIGHTS_DIR}: building a TINY RANDOM-WEIGHT refiner "
             "whose outputs are meaningless; pass a Difix folder (e.g. a local copy of nvidia/difix_ref) or one "
             "of our checkpoints for real refinement",
             stacklevel=2,
