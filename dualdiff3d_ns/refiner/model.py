@@ -200,6 +200,12 @@ class DualDiffRefiner(nn.Module):
     def _scale(self, latents: torch.Tensor) -> torch.Tensor:
         return (latents - self.vae.shift_factor) * self.vae.scaling_factor
 
+    def decode_step(self, eps: torch.Tensor, latents: torch.Tensor, skips) -> torch.Tensor:
+        """The one denoising step and the decoder: eps at timestep t -> x0 (scheduler step) -> decoded [-1, 1]."""
+        x0 = self.scheduler.step(eps.float(), self.config.timestep, latents).pred_original_sample
+        x0 = x0 / self.vae.scaling_factor + self.vae.shift_factor
+        return self.vae.decode(self._memory_format(x0.to(self.dtype)), skips)
+
     def sample_latents(self, posterior, num_samples: int, generator=None) -> torch.Tensor:
         """K scaled posterior samples per image, sample-major within an image: (B * K, c, h, w) in fp32."""
         params = posterior.parameters.float()
@@ -313,9 +319,7 @@ class DualDiffRefiner(nn.Module):
                 eps = self._difix_reference_eps(latents, refs, x.shape[-2:], size, num_samples, generator)
             else:
                 eps = self._structure_eps(latents, "self")
-            x0 = self.scheduler.step(eps.float(), self.config.timestep, latents).pred_original_sample
-            x0 = x0 / self.vae.scaling_factor + self.vae.shift_factor
-            decoded = self.vae.decode(self._memory_format(x0.to(self.dtype)), skips)
+            decoded = self.decode_step(eps, latents, skips)
         images = self._to_images(decoded, size, out_hw)
         return images.view(batch, num_samples, *images.shape[1:]).to(rendered.device)
 

@@ -41,9 +41,7 @@ def refine_for_training(
         eps = refiner._structure_eps(latents, "saa", dict(tokens))
     else:
         eps = refiner._structure_eps(latents, "self")
-    x0 = refiner.scheduler.step(eps.float(), refiner.config.timestep, latents).pred_original_sample
-    x0 = x0 / refiner.vae.scaling_factor + refiner.vae.shift_factor
-    decoded = refiner.vae.decode(refiner._memory_format(x0.to(refiner.dtype)), skips)
+    decoded = refiner.decode_step(eps, latents, skips)
     return refiner._to_images(decoded, size, out_hw)
 
 
@@ -72,9 +70,7 @@ def autoencode_for_training(refiner: DualDiffRefiner, images: torch.Tensor, gene
     x = refiner._to_model_input(images, size)
     posterior, _ = refiner.encode(x, keep_skips=False)
     latents = refiner.add_noise(refiner.sample_latents(posterior, 1, generator), generator)
-    x0 = refiner.scheduler.step(torch.zeros_like(latents), refiner.config.timestep, latents).pred_original_sample
-    x0 = x0 / refiner.vae.scaling_factor + refiner.vae.shift_factor
-    decoded = refiner.vae.decode(refiner._memory_format(x0.to(refiner.dtype)), None)
+    decoded = refiner.decode_step(torch.zeros_like(latents), latents, None)
     return refiner._to_images(decoded, size, size), posterior.kl().mean()
 
 

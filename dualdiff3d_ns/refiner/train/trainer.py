@@ -381,7 +381,8 @@ class RefinerTrainer:
         gen = torch.Generator(device=self.device).manual_seed(_stream_seed(self.config.seed, self.step, 0, 3))
         latents = []
         for i in range(min(max_items, len(self.dataset))):
-            x = refiner._to_model_input(self.dataset[i]["target"][None], tuple(self.dataset[i]["target"].shape[-2:]))
+            image = self.dataset[i]["target"]
+            x = refiner._to_model_input(image[None], tuple(image.shape[-2:]))
             posterior, _ = refiner.encode(x, keep_skips=False)
             latents.append(posterior.sample(generator=gen).float().flatten())
         scale = float(1.0 / torch.cat(latents).std().clamp_min(1e-6))

@@ -400,10 +400,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     config = tyro.cli(TripletsConfig, args=argv)
     try:
         path = make_triplets(config)
-    except (TripletsError, FileNotFoundError) as err:
-        print(f"dualdiff3d-make-triplets: error: {err}", file=sys.stderr)
-        return 2
-    except ValueError as err:  # DataError / PresetError from the dataparsers and overrides
+    except (ValueError, FileNotFoundError) as err:  # TripletsError, DataError / PresetError of dataparsers, overrides
         print(f"dualdiff3d-make-triplets: error: {err}", file=sys.stderr)
         return 2
     print(f"dualdiff3d-make-triplets: wrote {path}")
