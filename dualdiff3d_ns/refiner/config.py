@@ -93,7 +93,7 @@ TINY_VAE_CONFIG: dict[str, Any] = {
     "sample_size": 32,
 }
 
-# The shipped default refiner (issue 6): SD-Turbo's block types at CPU-trainable widths, ~1.9 M params per UNet.
+# The shipped default refiner (issue 6): SD-Turbo's block types at CPU-trainable widths, 1.49 M params per UNet.
 # Three UNet levels (attention at the two finest, as SD's three of four), one layer per block; a 4x VAE keeps
 # the latent of a 160x120 view at 40x30 so SAA attends over enough tokens to copy reference detail.
 SMALL_UNET_CONFIG: dict[str, Any] = {
@@ -165,7 +165,7 @@ class DualDiffConfig:
     """Fixed text prompt; its CLIP embedding is computed once when converting weights and stored."""
     size: str = "sd-turbo"
     """Layout preset for unet_config/vae_config left as None: "sd-turbo" (866 M + 84 M params), "small" (the shipped
-    default's, ~1.9 M per UNet + 0.95 M VAE) or "tiny" (tests)."""
+    default's, 1.49 M per UNet + 1.01 M VAE) or "tiny" (tests)."""
     unet_config: dict[str, Any] | None = None
     """diffusers UNet2DConditionModel config (both branches); None = the size preset's."""
     vae_config: dict[str, Any] | None = None
