@@ -232,8 +232,21 @@ def test_missing_poses_bounds(tmp_path):
 
 
 def test_missing_image_folder(tmp_path):
-    scene = make_scene(tmp_path / "s", folder="images_4")
-    expect_error(scene, r"no images_8/ or images/ folder \(found images_4/\)", downscale_factor=8)
+    scene = make_scene(tmp_path / "s", folder="images_3")  # 3 does not divide 8: nothing to make images_8/ from
+    expect_error(scene, r"no images_8/, images/ or images_k/ with k dividing 8 folder \(found images_3/\)",
+                 downscale_factor=8)
+
+
+def test_images_n_is_made_from_a_finer_images_k(tmp_path):
+    """LLFF's release has only images_8/ (504x378): downscale_factor 16 reads it at half size (252x189)."""
+    scene = make_scene(tmp_path / "s", folder="images_4", size=(16, 12))
+    cache = tmp_path / "cache"
+    out = parse_tiny(scene, downscale_factor=8, downscale_cache_dir=cache)
+    assert out.image_filenames[0].parent.name == "images_8" and out.image_filenames[0].is_relative_to(cache)
+    assert (int(out.cameras.width[0]), int(out.cameras.height[0])) == (8, 6)
+    with Image.open(out.image_filenames[0]) as image:
+        assert image.size == (8, 6)
+    assert sorted(p.name for p in scene.iterdir()) == ["images_4", "poses_bounds.npy"]  # the scene is untouched
 
 
 def test_image_count_differs_from_pose_rows(tmp_path):

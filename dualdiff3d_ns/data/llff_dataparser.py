@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -117,8 +118,9 @@ class LLFF(DataParser):
         )
 
     def _image_dir(self, data: Path) -> Path:
-        """The folder to read: images_{d}/ (images/ for d=1), or images/ when images_{d}/ is missing (downscaled
-        later, by `_downscaled_copy`, once the whole scene has been validated)."""
+        """The folder to read: images_{d}/ (images/ for d=1), or else the finest-but-one source it can be made from:
+        images_{k}/ with k dividing d (largest k first), then images/ (downscaled later by d/k, by
+        `_downscaled_copy`, once the whole scene has been validated). E.g. d=16 reads images_8/ at half size."""
         factor = self.config.downscale_factor
         if factor is None:
             factor = AUTO_DOWNSCALE if (data / f"images_{AUTO_DOWNSCALE}").is_dir() else 1
@@ -127,11 +129,20 @@ class LLFF(DataParser):
         folder = data / ("images" if factor == 1 else f"images_{factor}")
         if folder.is_dir():
             return folder
+        for k in range(factor - 1, 1, -1):
+            if factor % k == 0 and (data / f"images_{k}").is_dir():
+                return data / f"images_{k}"
         if (data / "images").is_dir():
-            return data / "images"  # downscaled by `_downscaled_copy` once the scene has been validated
+            return data / "images"
         found = ", ".join(sorted(p.name + "/" for p in data.iterdir() if p.is_dir())) or "no folders"
-        wanted = "images/" if factor == 1 else f"{folder.name}/ or images/"
+        wanted = "images/" if factor == 1 else f"{folder.name}/, images/ or images_k/ with k dividing {factor}"
         raise DataError(f"{data}: no {wanted} folder (found {found})")
+
+    @staticmethod
+    def _folder_factor(image_dir: Path) -> int:
+        """d of an images_{d}/ folder (1 for images/)."""
+        match = re.fullmatch(r"images_(\d+)", image_dir.name)
+        return int(match.group(1)) if match else 1
 
     def _load_scene(self) -> _Scene:
         data = self.config.data
@@ -169,9 +180,10 @@ class LLFF(DataParser):
         indices = sparse_split_indices(len(names), self.config.split)
 
         # Only now that the whole scene is known to be usable: make the missing images_{d}/ from images/.
-        factor = self.config.downscale_factor or 1
-        if image_dir.name == "images" and factor > 1:
-            image_dir, names, (width, height) = self._downscaled_copy(image_dir, names, factor, (width, height))
+        factor = self.config.downscale_factor or self._folder_factor(image_dir)
+        if factor != self._folder_factor(image_dir):
+            image_dir, names, (width, height) = self._downscaled_copy(
+                image_dir, names, factor // self._folder_factor(image_dir), (width, height), factor)
 
         c2w = llff_to_opengl(poses_bounds[:, :15].reshape(-1, 3, 5)[:, :, :4])
         poses, transform, scale = fit_world_to_views(
@@ -216,18 +228,19 @@ class LLFF(DataParser):
             init_aabb=frustum_aabb(cameras[torch.tensor(indices["train"])], torch.from_numpy(train_bounds) * scale),
         )
 
-    def _downscaled_copy(self, source: Path, names: List[str], factor: int, size):
-        """images/ downscaled by `factor` (Lanczos, PNG), built once and atomically in the cache directory."""
+    def _downscaled_copy(self, source: Path, names: List[str], factor: int, size, target_factor: int):
+        """`source` (images/ or images_k/) downscaled by `factor` (Lanczos, PNG) into images_{target_factor}/, built
+        once and atomically in the cache directory."""
         width, height = max(1, round(size[0] / factor)), max(1, round(size[1] / factor))
         cache_root = self.config.downscale_cache_dir or (
             Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dualdiff3d_ns" / "llff"
         )
         key = hashlib.sha1(str(source.resolve()).encode()).hexdigest()[:12]
-        target = cache_root / f"{source.parent.name}-{key}" / f"images_{factor}"
+        target = cache_root / f"{source.parent.name}-{key}" / f"images_{target_factor}"
         out_names = [Path(n).stem + ".png" for n in names]
         if not (target.is_dir() and all((target / n).is_file() for n in out_names)):
             CONSOLE.log(
-                f"[yellow]llff-data: {source.parent / f'images_{factor}'} not found: downscaling images/ by {factor} "
+                f"[yellow]llff-data: {source.parent / f'images_{target_factor}'} not found: downscaling {source.name}/ by {factor} "
                 f"({size[0]}x{size[1]} -> {width}x{height}) into {target}"
             )
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -242,7 +255,7 @@ class LLFF(DataParser):
             finally:
                 shutil.rmtree(staging, ignore_errors=True)
         else:
-            CONSOLE.log(f"llff-data: using images/ downscaled by {factor} from {target}")
+            CONSOLE.log(f"llff-data: using {source.name}/ downscaled by {factor} from {target}")
         return target, out_names, (width, height)
 
 

@@ -118,9 +118,23 @@ SMALL_VAE_CONFIG: dict[str, Any] = {
     "sample_size": 128,
 }
 
+# The TAEF2 layout (issue 11): the pretrained tiny autoencoder of madebyollin/taesd (TAESD layout + TAEF2's pool
+# branch, 32 latent channels at 1/8, 1.34 M parameters per half; `tiny_autoencoder.py`) with the small UNets at 32
+# latent channels. Latent scale and shift: TAEF2's latents on 12 LLFF frames (6 fern, 6 flower) have mean 0.056 and
+# std 0.862, so (z - 0.056) * 1.16 has zero mean and unit variance, the scale the forward noise assumes.
+TAEF2_UNET_CONFIG: dict[str, Any] = {**SMALL_UNET_CONFIG, "in_channels": 32, "out_channels": 32}
+TAEF2_VAE_CONFIG: dict[str, Any] = {
+    "_class_name": "TinyAutoencoder",
+    "latent_channels": 32,
+    "width": 64,
+    "scaling_factor": 1.16,
+    "shift_factor": 0.056,
+}
+
 SIZE_PRESETS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "sd-turbo": (SD_TURBO_UNET_CONFIG, SD_TURBO_VAE_CONFIG),
     "small": (SMALL_UNET_CONFIG, SMALL_VAE_CONFIG),
+    "taef2": (TAEF2_UNET_CONFIG, TAEF2_VAE_CONFIG),
     "tiny": (TINY_UNET_CONFIG, TINY_VAE_CONFIG),
 }
 
@@ -164,8 +178,9 @@ class DualDiffConfig:
     prompt: str = "remove degradation"
     """Fixed text prompt; its CLIP embedding is computed once when converting weights and stored."""
     size: str = "sd-turbo"
-    """Layout preset for unet_config/vae_config left as None: "sd-turbo" (866 M + 84 M params), "small" (the shipped
-    default's, 1.49 M per UNet + 1.01 M VAE) or "tiny" (tests)."""
+    """Layout preset for unet_config/vae_config left as None: "sd-turbo" (866 M + 84 M params), "small" (1.49 M per
+    UNet + 1.01 M VAE, trained from scratch), "taef2" (the small UNets on the pretrained TAEF2 autoencoder, 2.68 M)
+    or "tiny" (tests)."""
     unet_config: dict[str, Any] | None = None
     """diffusers UNet2DConditionModel config (both branches); None = the size preset's."""
     vae_config: dict[str, Any] | None = None
@@ -190,6 +205,10 @@ class DualDiffConfig:
     """Keep UNet/VAE convolutions in channels_last memory format."""
     cuda_graph: bool = False
     """Replay the structure UNet from captured CUDA graphs (one per input shape); CUDA only."""
+    latent_skip: bool = False
+    """The one step as x0 = x_t − √((1−ᾱ_t)/ᾱ_t)·ε_θ (a skip-connected step: a UNet that predicts ε = 0 returns its
+    input latent) instead of DDPM's x0 = (x_t − √(1−ᾱ_t)·ε_θ)/√ᾱ_t. For from-scratch UNets on a pretrained
+    autoencoder (size "taef2"): with zero-initialised UNet outputs the untrained refiner is the autoencoder itself."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

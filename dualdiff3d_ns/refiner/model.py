@@ -23,6 +23,7 @@ from torch import nn
 from .attention import SAAStore, attn1_layers, set_saa_processors
 from .config import DualDiffConfig
 from .cuda_graphs import UNetGraphs
+from .tiny_autoencoder import TINY_AUTOENCODER_CLASS, TinySkipAutoencoder
 from .vae import SkipAutoencoder, init_kwargs
 
 PROMPT_TOKENS = 77  # CLIP context length: Difix pads/truncates its prompt to 77 tokens
@@ -68,8 +69,10 @@ class DualDiffRefiner(nn.Module):
         unet_kwargs = init_kwargs(UNet2DConditionModel, config.unet_layout)
         self.structure_unet = UNet2DConditionModel(**unet_kwargs)
         self.appearance_unet = UNet2DConditionModel(**unet_kwargs) if config.mode == "dualdiff" else None
-        self.vae = SkipAutoencoder(
-            config.vae_layout,
+        vae_layout = config.vae_layout
+        autoencoder = TinySkipAutoencoder if vae_layout.get("_class_name") == TINY_AUTOENCODER_CLASS else SkipAutoencoder
+        self.vae = autoencoder(
+            vae_layout,
             gamma=config.gamma,
             skip_init=config.skip_init,
             ignore_skip=config.ignore_skip,
@@ -201,8 +204,13 @@ class DualDiffRefiner(nn.Module):
         return (latents - self.vae.shift_factor) * self.vae.scaling_factor
 
     def decode_step(self, eps: torch.Tensor, latents: torch.Tensor, skips) -> torch.Tensor:
-        """The one denoising step and the decoder: eps at timestep t -> x0 (scheduler step) -> decoded [-1, 1]."""
-        x0 = self.scheduler.step(eps.float(), self.config.timestep, latents).pred_original_sample
+        """The one denoising step and the decoder: eps at timestep t -> x0 (scheduler step, or the skip-connected
+        step of `config.latent_skip`) -> decoded [-1, 1]."""
+        if self.config.latent_skip:
+            abar = self.scheduler.alphas_cumprod[self.config.timestep].item()
+            x0 = latents - math.sqrt((1 - abar) / abar) * eps.float()
+        else:
+            x0 = self.scheduler.step(eps.float(), self.config.timestep, latents).pred_original_sample
         x0 = x0 / self.vae.scaling_factor + self.vae.shift_factor
         return self.vae.decode(self._memory_format(x0.to(self.dtype)), skips)
 

@@ -46,8 +46,12 @@ class RefinerTrainConfig:
     init_weights: Optional[Path] = None
     """Start from these weights (Difix folder / .pkl / our checkpoint, as load_refiner reads them; paper: Difix);
     None = a random-weight refiner of `size` (from scratch)."""
-    size: Literal["sd-turbo", "small", "tiny"] = "sd-turbo"
-    """Layout of a from-scratch refiner (ignored with init_weights): "small" is the shipped default's."""
+    size: Literal["sd-turbo", "small", "taef2", "tiny"] = "sd-turbo"
+    """Layout of a from-scratch refiner (ignored with init_weights). "taef2": the shipped default's, small UNets on
+    the pretrained TAEF2 autoencoder (needs autoencoder_weights; the one step is skip-connected, `latent_skip`)."""
+    autoencoder_weights: Optional[Path] = None
+    """size "taef2" from scratch: folder holding taef2_encoder.pth and taef2_decoder.pth (madebyollin/taesd, MIT),
+    loaded strictly into the frozen encoder and the decoder's base weights."""
     stage: Literal["refiner", "autoencoder"] = "refiner"
     """"refiner": the paper's training (UNets, decoder LoRA + skips; encoder frozen). "autoencoder": the VAE alone
     as an image autoencoder (encoder + decoder base, no skips) on the triplets' ground truth and renders, then its
@@ -106,6 +110,9 @@ class RefinerTrainConfig:
         for name in ("batch_size", "max_steps", "crop_size", "steps_per_save", "steps_per_log"):
             if getattr(self, name) < 1:
                 raise TrainConfigError(f"RefinerTrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.size == "taef2" and self.init_weights is None and self.resume is None and self.autoencoder_weights is None:
+            raise TrainConfigError("RefinerTrainConfig.size=taef2 from scratch needs autoencoder_weights: a folder with "
+                                   "taef2_encoder.pth and taef2_decoder.pth")
         if self.lr <= 0 or self.skip_lr_scale <= 0:
             raise TrainConfigError(f"RefinerTrainConfig.lr and skip_lr_scale must be > 0, got {self.lr}, "
                                    f"{self.skip_lr_scale}")
@@ -248,7 +255,10 @@ class RefinerTrainer:
             return load_refiner(resume / REFINER_DIR, **common)
         if cfg.init_weights is not None:
             return load_refiner(cfg.init_weights, base_model=cfg.base_model, **common)
-        refiner = build_refiner(DualDiffConfig(size=cfg.size), seed=cfg.seed, **common)
+        # On the pretrained TAEF2 autoencoder the step is skip-connected: zero UNet outputs = the autoencoder itself.
+        refiner = build_refiner(DualDiffConfig(size=cfg.size, latent_skip=cfg.size == "taef2"), seed=cfg.seed, **common)
+        if cfg.size == "taef2":
+            refiner.vae.load_pretrained(cfg.autoencoder_weights)
         if cfg.zero_init_unet_out:
             for unet in (refiner.structure_unet, refiner.appearance_unet):
                 if unet is not None:
@@ -437,13 +447,14 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     from ..config import RefinerConfigError
     from ..loading import RefinerWeightsError, RefinerWeightsNotFoundError
+    from ..tiny_autoencoder import TinyAutoencoderWeightsError
 
     config = tyro.cli(RefinerTrainConfig, args=argv)
     try:
         trainer = RefinerTrainer(config)
         last = trainer.train()
     except (TrainConfigError, TripletsError, RefinerConfigError, RefinerWeightsError,
-            RefinerWeightsNotFoundError) as err:
+            RefinerWeightsNotFoundError, TinyAutoencoderWeightsError) as err:
         print(f"dualdiff3d-train-refiner: error: {err}", file=sys.stderr)
         return 2
     finally:

@@ -66,6 +66,10 @@ class TripletsConfig:
     (e.g. --model-overrides pipeline.model.num_random 5000)."""
     seed: int = 0
     """machine.seed of the runs."""
+    merge: List[Path] = field(default_factory=list)
+    """Instead of training: merge these finished triplet folders into out_dir (their .npz files are copied), with
+    the whole scenes named by eval_scenes held out for evaluation (None: each folder's own splits are kept). One
+    make-triplets job per scene can so run side by side, and leave-one-scene-out folds reuse the same renders."""
 
 
 def scene_kind(scene: Path) -> str:
@@ -163,25 +167,28 @@ def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray],
     held = [("test", parser.get_dataparser_outputs("test"), indices["test"])]
     if val_is_held_out(indices):
         held.append(("val", parser.get_dataparser_outputs("val"), indices["val"]))
-    train_set = InputDataset(train_out)
+    # The run's datamanager may train at a reduced resolution (camera_res_scale_factor): render and compare there.
+    scale = float(getattr(pipeline.datamanager.config, "camera_res_scale_factor", 1.0))
+    train_set = InputDataset(train_out, scale_factor=scale)
     train_c2w = train_out.cameras.camera_to_worlds
     model = pipeline.model
     model.eval()
     arrays: Dict[str, list] = {k: [] for k in ARRAYS}
     device = model.device
     for _, outputs, view_ids in held:
-        dataset = InputDataset(outputs)
-        closest = closest_training_views(outputs.cameras.camera_to_worlds, train_c2w)
+        dataset = InputDataset(outputs, scale_factor=scale)
+        cameras = dataset.cameras
+        closest = closest_training_views(cameras.camera_to_worlds, train_c2w)
         for j in range(len(dataset)):
-            camera = outputs.cameras[j : j + 1].to(device)
+            camera = cameras[j : j + 1].to(device)
             with torch.no_grad():
                 rendered = model.get_outputs_for_camera(camera)["rgb"]
             ref = int(closest[j])
             arrays["rendered"].append(_to_uint8(rendered))
             arrays["target"].append(_to_uint8(dataset.get_image_float32(j)))
             arrays["reference"].append(_to_uint8(train_set.get_image_float32(ref)))
-            arrays["camera_to_worlds"].append(outputs.cameras.camera_to_worlds[j].float().numpy())
-            arrays["intrinsics"].append(_intrinsics(outputs.cameras[j : j + 1])[0])
+            arrays["camera_to_worlds"].append(cameras.camera_to_worlds[j].float().numpy())
+            arrays["intrinsics"].append(_intrinsics(cameras[j : j + 1])[0])
             arrays["reference_camera_to_worlds"].append(train_c2w[ref].float().numpy())
             arrays["view_indices"].append(view_ids[j])
             arrays["reference_indices"].append(indices["train"][ref])
@@ -255,16 +262,47 @@ def make_triplets(config: TripletsConfig) -> Path:
                 arrays, indices = render_triplets(pipeline, dp_config)
                 arrays["iterations"] = np.asarray(config.iterations, dtype=np.int64)
                 del pipeline
-            if scene.name in eval_scenes:
-                splits = ["eval"] * len(arrays["view_indices"])
-            elif not eval_scenes:  # one scene: its test views (every 8th image) are the evaluation triplets
-                splits = ["eval" if v in indices["test"] else "train" for v in arrays["view_indices"].tolist()]
-            else:
-                splits = ["train"] * len(arrays["view_indices"])
+            splits = assign_splits(scene.name, arrays["view_indices"].tolist(), indices["test"], eval_scenes)
             entries.append(write_triplets_file(out_dir, scene.name, n, arrays, splits, indices["train"], scene))
             # After every run: an interrupted job leaves a usable manifest, and a rerun skips the finished runs.
             manifest = write_manifest(out_dir, entries, eval_scenes, config.iterations)
     return manifest
+
+
+def assign_splits(scene: str, view_indices: List[int], test_indices: List[int], eval_scenes: List[str]) -> List[str]:
+    """'train' / 'eval' per triplet: whole eval scenes are held out; without any, a scene's test views are."""
+    if not eval_scenes:  # one scene: its test views (every 8th image) are the evaluation triplets
+        return ["eval" if v in test_indices else "train" for v in view_indices]
+    return ["eval" if scene in eval_scenes else "train"] * len(view_indices)
+
+
+def merge_triplets(sources: List[Path], out_dir: Path, eval_scenes: Optional[List[str]]) -> Path:
+    """Merge finished triplet folders into `out_dir` (files copied, splits recomputed); returns the manifest path."""
+    import shutil
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    entries: List[Dict[str, Any]] = []
+    iterations = set()
+    for source in sources:
+        manifest = read_manifest(source)
+        iterations.add(int(manifest.get("iterations", -1)))
+        entries += [dict(e, _root=manifest["_root"]) for e in manifest["entries"]]
+    names = sorted({e["scene"] for e in entries})
+    files = [e["file"] for e in entries]
+    if len(set(files)) != len(files):
+        raise TripletsError(f"merge: the sources share triplet files {sorted(f for f in files if files.count(f) > 1)}")
+    unknown = sorted(set(eval_scenes or []) - set(names))
+    if unknown:
+        raise TripletsError(f"merge: eval_scenes {unknown} are not among the merged scenes {names}")
+    for entry in entries:
+        root = Path(entry.pop("_root"))
+        if root.resolve() != out_dir.resolve():
+            shutil.copyfile(root / entry["file"], out_dir / entry["file"])
+        if eval_scenes is not None:
+            entry["splits"] = assign_splits(entry["scene"], entry["view_indices"], [], list(eval_scenes))
+    # One iteration count when the sources agree; -1 marks a merge of runs of different lengths.
+    return write_manifest(out_dir, entries, list(eval_scenes or []), iterations.pop() if len(iterations) == 1 else -1)
 
 
 def triplets_file_name(scene: str, num_train_views: int) -> str:
@@ -399,7 +437,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     config = tyro.cli(TripletsConfig, args=argv)
     try:
-        path = make_triplets(config)
+        path = merge_triplets(config.merge, config.out_dir, config.eval_scenes) if config.merge else make_triplets(config)
     except (ValueError, FileNotFoundError) as err:  # TripletsError, DataError / PresetError of dataparsers, overrides
         print(f"dualdiff3d-make-triplets: error: {err}", file=sys.stderr)
         return 2
