@@ -118,3 +118,36 @@ def test_a_rerun_reuses_finished_runs_and_rewrites_the_same_manifest(triplets, m
     # Other settings (here: iterations) make the stored renders stale: those runs are made again.
     with pytest.raises(AssertionError, match="trained again"):
         make_triplets(_config(manifest_path.parent, iterations=21))
+
+
+def _fake_run(out_dir: Path, scene: str, views=(1, 2, 3, 8)) -> None:
+    from dualdiff3d_ns.refiner.train.triplets import assign_splits, write_manifest, write_triplets_file
+
+    m = len(views)
+    arrays = {"rendered": np.zeros((m, 4, 6, 3), np.uint8), "target": np.full((m, 4, 6, 3), 9, np.uint8),
+              "reference": np.zeros((m, 4, 6, 3), np.uint8), "camera_to_worlds": np.zeros((m, 3, 4), np.float32),
+              "intrinsics": np.ones((m, 4), np.float32), "reference_camera_to_worlds": np.zeros((m, 3, 4), np.float32),
+              "view_indices": np.asarray(views), "reference_indices": np.zeros(m, np.int64)}
+    out_dir.mkdir(parents=True)
+    splits = assign_splits(scene, list(views), [0, 8], [])
+    assert splits == ["train", "train", "train", "eval"]  # one scene: its test views (every 8th) are held out
+    write_manifest(out_dir, [write_triplets_file(out_dir, scene, 3, arrays, splits, [4, 5, 6])], [], 20)
+
+
+def test_merge_holds_out_whole_scenes_and_leaves_the_sources_alone(tmp_path):
+    """Leave-one-scene-out folds from one make-triplets job per scene: the eval scene's triplets are all 'eval',
+    every other scene's are all 'train', the files are copied and the source folders are untouched."""
+    from dualdiff3d_ns.refiner.train.triplets import merge_triplets
+
+    _fake_run(tmp_path / "a", "fern")
+    _fake_run(tmp_path / "b", "lego")
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+    manifest = read_manifest(merge_triplets([tmp_path / "a", tmp_path / "b"], tmp_path / "fold", ["lego"]))
+    assert manifest["eval_scenes"] == ["lego"] and manifest["iterations"] == 20
+    assert {e["scene"]: set(e["splits"]) for e in manifest["entries"]} == {"fern": {"train"}, "lego": {"eval"}}
+    assert len(TripletDataset(tmp_path / "fold", "train")) == 4 and len(TripletDataset(tmp_path / "fold", "eval")) == 4
+    assert sorted(str(p) for p in tmp_path.rglob("*") if "fold" not in p.parts) == before
+    every = read_manifest(merge_triplets([tmp_path / "a", tmp_path / "b"], tmp_path / "all", []))
+    assert all(set(e["splits"]) == {"train"} for e in every["entries"])  # --eval-scenes with no name: all train
+    with pytest.raises(TripletsError, match="not among the merged scenes"):
+        merge_triplets([tmp_path / "a"], tmp_path / "bad", ["flower"])

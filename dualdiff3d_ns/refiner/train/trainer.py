@@ -82,7 +82,8 @@ class RefinerTrainConfig:
     batch_size: int = 8
     """Global batch size (paper 8), split evenly over the DDP ranks."""
     max_steps: int = 10_000
-    """Optimizer steps (paper 10k)."""
+    """Optimizer steps (paper 10k); 0 writes the initial refiner to final/ (e.g. the untrained TAEF2 layout, which
+    is its pretrained autoencoder: the "autoencoder-only" row of an evaluation)."""
     crop_size: int = 512
     """Side (px) of the random square crop taken at the same place from rendered view, ground truth and reference
     (so triplets of any size batch together); clamped to the smallest triplet."""
@@ -107,9 +108,11 @@ class RefinerTrainConfig:
     """Torch device; None = this rank's CUDA device if available, else the CPU."""
 
     def __post_init__(self) -> None:
-        for name in ("batch_size", "max_steps", "crop_size", "steps_per_save", "steps_per_log"):
+        for name in ("batch_size", "crop_size", "steps_per_save", "steps_per_log"):
             if getattr(self, name) < 1:
                 raise TrainConfigError(f"RefinerTrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_steps < 0:
+            raise TrainConfigError(f"RefinerTrainConfig.max_steps must be >= 0, got {self.max_steps}")
         if self.size == "taef2" and self.init_weights is None and self.resume is None and self.autoencoder_weights is None:
             raise TrainConfigError("RefinerTrainConfig.size=taef2 from scratch needs autoencoder_weights: a folder with "
                                    "taef2_encoder.pth and taef2_decoder.pth")
