@@ -77,7 +77,7 @@ def plan(args: argparse.Namespace, work: Path) -> List[Step]:
     tiny = args.tiny
     iters = 40 if tiny else 10_000
     latency = [_py(), str(REPO / "benchmarks" / "refiner_latency.py"), "--out", str(work / "a" / "refiner_latency.json"),
-               "--md", str(work / "a" / "refiner_latency.md"), "--budget-s", "60" if tiny else "330"]
+               "--md", str(work / "a" / "refiner_latency.md"), "--budget-s", "60" if tiny else str(args.latency_budget_s)]
     if tiny:
         latency += ["--tiny", "--cpu", "--sections", "E"]
     main = ["dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d", "splatfacto"]
@@ -222,6 +222,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--runs-dir", type=Path, default=Path("/tmp/gpu_campaign_runs"), help="nerfstudio run folders")
     p.add_argument("--data-root", type=Path, default=REPO / ".whl" / "data" / "llff", help="LLFF scenes (fern, flower)")
     p.add_argument("--deadline-minutes", type=float, default=8.5, help="stop starting work after this long")
+    p.add_argument("--latency-budget-s", type=int, default=330, help="time budget of step a (refiner_latency.py)")
     p.add_argument("--only", nargs="+", default=None, help="run only these steps (a s b c d e)")
     p.add_argument("--tiny", action="store_true", help="CPU dry run: tiny sizes, the sample scene")
     p.add_argument("--tiny-scene", default="sample", help="--tiny: scene folder name under --data-root")

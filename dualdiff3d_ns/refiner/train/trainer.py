@@ -87,6 +87,13 @@ class RefinerTrainConfig:
     crop_size: int = 512
     """Side (px) of the random square crop taken at the same place from rendered view, ground truth and reference
     (so triplets of any size batch together); clamped to the smallest triplet."""
+    flip: bool = True
+    """Random horizontal flips of each training sample (render, ground truth and reference together)."""
+    color_jitter: float = 0.0
+    """Per-sample random colour change applied alike to render, ground truth and reference: an RGB channel
+    permutation and per-channel gains in [1 - c, 1 + c] (0 = off). Few training scenes carry their own colour
+    statistics, which an unaugmented refiner learns as a global colour shift (measured: fern refined greener after
+    training on flower + lego); with this, colour can only come from the render and the reference."""
     train_vae_base: bool = False
     """Also train the VAE decoder's base weights (from scratch they are random; with Difix weights only the
     decoder LoRA and skip convs are trained, as in Difix). The encoder is always frozen."""
@@ -308,13 +315,33 @@ class RefinerTrainer:
             h, w = item["rendered"].shape[-2:]
             top = int(torch.randint(0, h - self.crop + 1, (1,), generator=gen))
             left = int(torch.randint(0, w - self.crop + 1, (1,), generator=gen))
+            crops = {}
             for key in out:
                 image = item[key]
                 h, w = image.shape[-2:]
                 # The reference is cropped at the same place when it has the view's size (it does for our triplets).
                 t, l = min(top, h - self.crop), min(left, w - self.crop)
-                out[key].append(image[:, t : t + self.crop, l : l + self.crop])
+                crops[key] = image[:, t : t + self.crop, l : l + self.crop]
+            for key, image in self._augment(crops, gen).items():
+                out[key].append(image)
         return {k: torch.stack(v).to(self.device) for k, v in out.items()}
+
+    def _augment(self, images: Dict[str, torch.Tensor], gen: torch.Generator) -> Dict[str, torch.Tensor]:
+        """One sample's render / ground truth / reference, flipped and colour-jittered alike (one draw for all)."""
+        cfg = self.config
+        flip = cfg.flip and bool(torch.rand((), generator=gen) < 0.5)
+        perm = gains = None
+        if cfg.color_jitter > 0:
+            perm = torch.randperm(3, generator=gen)
+            gains = 1 + cfg.color_jitter * (2 * torch.rand(3, 1, 1, generator=gen) - 1)
+        out = {}
+        for key, image in images.items():
+            if flip:
+                image = image.flip(-1)
+            if perm is not None:
+                image = (image[perm] * gains).clamp(0, 1)
+            out[key] = image
+        return out
 
     # ------------------------------------------------------------------ steps
     def _autocast(self):
