@@ -16,7 +16,7 @@ cp "$SHARED"/device-wheels/*.whl .whl/
 # peft is pure Python; its own dependencies (transformers, accelerate, safetensors, ...) are in the GPU image.
 "$PY" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 -d .whl peft==0.22.0
-"$PY" -m pip wheel -q --no-deps --no-build-isolation -w .whl .
+# No wheel of this package: benchmarks/device_env.sh installs it from the travelling working tree (carry limit).
 TORCH_HOME=.whl/torch_home "$PY" -m dualdiff3d_ns.perceptual --weights-dir "$SHARED/weights" --backbones alexnet
 for scene in ${SCENES:-llff/fern}; do
   mkdir -p ".whl/data/$(dirname "$scene")" && cp -r "$SHARED/data/$scene" ".whl/data/$scene"

@@ -118,7 +118,7 @@ def main() -> int:
         fmt = lambda v, f: (f % v) if v is not None else "-"  # noqa: E731
         print(f"| {r['method']} | {r['wall_s']} | {fmt(r['step_ms'], '%.2f')} | {fmt(r['peak_gpu_mb'], '%.0f')} | "
               f"{fmt(r['psnr'], '%.2f')} | {fmt(r['ssim'], '%.3f')} | {fmt(r['lpips'], '%.3f')} |")
-    return 0
+    return 1 if any("error" in r for r in rows) else 0  # a failed run must not pass for a finished step
 
 
 if __name__ == "__main__":
