@@ -118,3 +118,25 @@ def test_released_taef2_files_reconstruct_llff_fern():
         y = ((ae.decode(posterior.mode(), skips) + 1) / 2).clamp(0, 1)
     psnr = -10 * torch.log10(((y - x) ** 2).mean())
     assert psnr > 24.0
+
+
+def test_training_augmentation_changes_render_target_and_reference_alike():
+    """Flips and colour jitter (RefinerTrainConfig.flip / color_jitter) draw once per sample: the same flip, channel
+    permutation and gains hit the render, its ground truth and its reference, so no pixel correspondence is lost."""
+    from types import SimpleNamespace
+
+    from dualdiff3d_ns.refiner.train.trainer import RefinerTrainConfig, RefinerTrainer
+
+    config = RefinerTrainConfig(flip=True, color_jitter=0.2)
+    image = torch.rand(3, 8, 10, generator=_gen(1))
+    images = {"rendered": image, "target": image.clone(), "reference": image.clone()}
+    seen = set()
+    for seed in range(8):
+        out = RefinerTrainer._augment(SimpleNamespace(config=config), images, _gen(seed))
+        assert torch.equal(out["rendered"], out["target"]) and torch.equal(out["rendered"], out["reference"])
+        again = RefinerTrainer._augment(SimpleNamespace(config=config), images, _gen(seed))
+        assert torch.equal(again["rendered"], out["rendered"])  # a function of the sample's generator
+        seen.add(bool(torch.allclose(out["rendered"].mean((1, 2)), image.mean((1, 2)))))
+    assert False in seen  # the colours do change
+    off = RefinerTrainConfig(flip=False, color_jitter=0.0)
+    assert torch.equal(RefinerTrainer._augment(SimpleNamespace(config=off), images, _gen(0))["rendered"], image)
