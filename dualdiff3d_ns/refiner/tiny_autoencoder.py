@@ -22,11 +22,9 @@ from typing import Any
 
 import torch
 from diffusers.models.autoencoders.vae import DiagonalGaussianDistribution
-from peft import LoraConfig, inject_adapter_in_model
-from peft.tuners.tuners_utils import BaseTunerLayer
 from torch import nn
 
-from .vae import LORA_ADAPTER, _add_per_group
+from .vae import DecoderLoRA, _add_per_group
 
 TINY_AUTOENCODER_CLASS = "TinyAutoencoder"
 """`_class_name` of a vae_config that selects this autoencoder (diffusers' configs name their class the same way)."""
@@ -134,7 +132,7 @@ class TinyDecoder(nn.Module):
         return x
 
 
-class TinySkipAutoencoder(nn.Module):
+class TinySkipAutoencoder(DecoderLoRA, nn.Module):
     """Tiny pretrained autoencoder with decoder skips and LoRA, behind `SkipAutoencoder`'s interface.
 
     Images cross this module in the refiner's [-1, 1] convention; TAESD works on [0, 1] internally.
@@ -163,27 +161,8 @@ class TinySkipAutoencoder(nn.Module):
         self.ignore_skip = ignore_skip
         self.lora_targets: list[str] = []
         if lora_rank > 0:
-            targets = default_lora_targets(self) if lora_targets is None else list(lora_targets)
-            known = {name for name, _ in self.named_modules()}
-            unknown = [t for t in targets if t not in known]
-            if unknown:
-                raise ValueError(f"tiny autoencoder LoRA targets not in this layout: {unknown[:8]}")
-            config = LoraConfig(r=lora_rank, lora_alpha=lora_alpha, init_lora_weights="gaussian", target_modules=targets)
-            inject_adapter_in_model(config, self, adapter_name=LORA_ADAPTER)
-            self.lora_targets = targets
-
-    @property
-    def lora_layers(self) -> list[BaseTunerLayer]:
-        return [m for m in self.modules() if isinstance(m, BaseTunerLayer)]
-
-    @property
-    def lora_merged(self) -> bool:
-        return any(layer.merged for layer in self.lora_layers)
-
-    def merge_lora(self) -> None:
-        for layer in self.lora_layers:
-            if not layer.merged:
-                layer.merge()
+            self.inject_lora(default_lora_targets(self) if lora_targets is None else list(lora_targets), lora_rank,
+                             lora_alpha)
 
     def encode(self, images: torch.Tensor, keep_skips: bool = True):
         """Images in [-1, 1] -> (zero-variance posterior over the latents, skip activations or None)."""

@@ -118,7 +118,35 @@ def _add_per_group(sample: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
     return (sample.view(groups, n // groups, *sample.shape[1:]) + skip[:, None]).reshape(sample.shape)
 
 
-class SkipAutoencoder(nn.Module):
+class DecoderLoRA:
+    """The decoder LoRA of a skip autoencoder (peft adapter "vae_skip"): injection, the layers, merging."""
+
+    def inject_lora(self, targets: list[str], lora_rank: int, lora_alpha: float) -> None:
+        """LoRA of rank r on the named modules (zero-initialised B: the delta starts at zero)."""
+        known = {name for name, _ in self.named_modules()}
+        unknown = [t for t in targets if t not in known]
+        if unknown:
+            raise ValueError(f"VAE LoRA targets not in this VAE layout: {unknown[:8]}")
+        config = LoraConfig(r=lora_rank, lora_alpha=lora_alpha, init_lora_weights="gaussian", target_modules=targets)
+        inject_adapter_in_model(config, self, adapter_name=LORA_ADAPTER)
+        self.lora_targets = list(targets)
+
+    @property
+    def lora_layers(self) -> list[BaseTunerLayer]:
+        return [m for m in self.modules() if isinstance(m, BaseTunerLayer)]
+
+    @property
+    def lora_merged(self) -> bool:
+        return any(layer.merged for layer in self.lora_layers)
+
+    def merge_lora(self) -> None:
+        """Fold the LoRA deltas into the base weights (inference: ~2x fewer decoder kernels)."""
+        for layer in self.lora_layers:
+            if not layer.merged:
+                layer.merge()
+
+
+class SkipAutoencoder(DecoderLoRA, nn.Module):
     """SD VAE with Difix's encoder->decoder skips and decoder LoRA; keys equal Difix's `vae.state_dict()`."""
 
     def __init__(
@@ -144,29 +172,8 @@ class SkipAutoencoder(nn.Module):
         self.ignore_skip = ignore_skip
         self.lora_targets: list[str] = []
         if lora_rank > 0:
-            targets = difix_lora_targets(self) if lora_targets is None else list(lora_targets)
-            known = {name for name, _ in self.named_modules()}
-            unknown = [t for t in targets if t not in known]
-            if unknown:
-                raise ValueError(f"VAE LoRA targets not in this VAE layout: {unknown[:8]}")
-            config = LoraConfig(r=lora_rank, lora_alpha=lora_alpha, init_lora_weights="gaussian",
-                                target_modules=targets)
-            inject_adapter_in_model(config, self, adapter_name=LORA_ADAPTER)
-            self.lora_targets = targets
-
-    @property
-    def lora_layers(self) -> list[BaseTunerLayer]:
-        return [m for m in self.modules() if isinstance(m, BaseTunerLayer)]
-
-    @property
-    def lora_merged(self) -> bool:
-        return any(layer.merged for layer in self.lora_layers)
-
-    def merge_lora(self) -> None:
-        """Fold the LoRA deltas into the base weights (inference: ~2x fewer decoder kernels)."""
-        for layer in self.lora_layers:
-            if not layer.merged:
-                layer.merge()
+            self.inject_lora(difix_lora_targets(self) if lora_targets is None else list(lora_targets), lora_rank,
+                             lora_alpha)
 
     def encode(self, images: torch.Tensor, keep_skips: bool = True):
         """Images in [-1, 1] -> (posterior over unscaled latents, skip activations or None)."""
