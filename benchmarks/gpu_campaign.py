@@ -40,8 +40,8 @@ DEFAULT_STATE_DIR = REPO / "benchmarks" / "gpu_results"
 TINY_HARNESS = ["--downscale-factor", "1", "--refine-every", "20", "--validate-every", "10",
                 "--set", "pipeline.model.rasterizer_backend=torch", "--set", "pipeline.model.num_downscales=0",
                 "--set", "pipeline.model.num_random=500", "--set", "pipeline.model.warmup_length=5",
-                "--set", "pipeline.model.refine_every=5", "--set", "pipeline.datamanager.rro.psf.num_candidates=2"]
-"""--tiny: the harness on the 80x60 sample scene, one refinement round of two candidates (tests/test_benchmarks_e2e)."""
+                "--set", "pipeline.model.refine_every=5"]
+"""--tiny: the harness on the 80x60 sample scene with one refinement round (as tests/test_benchmarks_e2e)."""
 DONE = "DONE"
 """Marker file of a finished step (written only when every command of the step exited 0 within the deadline)."""
 

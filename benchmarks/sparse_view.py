@@ -520,6 +520,9 @@ class PlannedRun:
     overrides: Dict[str, Any]
     """Every dotted field the harness sets (method, schedule, views, seed, --set), in the order applied."""
     config_hash: str
+    method_name: str = ""
+    """The registered nerfstudio method the run trains as (ns-eval looks its datamanager up by this name): a preset's
+    or a benchmark method's base, e.g. dualdiff3d for the Difix-mode row."""
 
     @property
     def stamp(self) -> str:
@@ -551,7 +554,7 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
             raise BenchmarkError(f"method {run.method!r} ({method.base}): no field {dotted!r}{hint}")
     identity = {"base": Path(method.base).name, "scene": run.scene_name, "overrides": overrides}
     digest = hashlib.sha1(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:8]
-    return PlannedRun(run, method, overrides, digest)
+    return PlannedRun(run, method, overrides, digest, method_name=config.method_name)
 
 
 def check_common_overrides(common: Mapping[str, Any], configs: Mapping[str, Any]) -> None:
@@ -563,7 +566,8 @@ def check_common_overrides(common: Mapping[str, Any], configs: Mapping[str, Any]
 
 def run_dir_of(planned: PlannedRun, settings: Settings) -> Path:
     # ns-train writes to output_dir / experiment_name / method_name / timestamp.
-    return settings.runs_dir / planned.run.scene_name / planned.run.method / planned.stamp
+    # The method folder is the registered method (the stamp's config hash keeps presets of one method apart).
+    return settings.runs_dir / planned.run.scene_name / (planned.method_name or planned.run.method) / planned.stamp
 
 
 def train_command(planned: PlannedRun, settings: Settings, resume_from: Optional[int] = None) -> List[str]:
@@ -581,7 +585,7 @@ def train_command(planned: PlannedRun, settings: Settings, resume_from: Optional
         "--data", str(run.scene),
         "--output_dir", str(settings.runs_dir),
         "--experiment_name", run.scene_name,
-        "--method_name", run.method,
+        "--method_name", planned.method_name or run.method,
         "--timestamp", planned.stamp,
         "--vis", "tensorboard",
         *top, *extra,

@@ -93,8 +93,10 @@ def test_command_line_parses_to_the_planned_config(tmp_path, configs):
     parsed = tyro.cli(tyro.conf.FlagConversionOff[TrainerConfig], default=sv.base_config(planned.method), args=flags)
     for dotted, value in planned.overrides.items():
         assert sv.get_field(parsed, dotted) == value, dotted
-    assert parsed.method_name == "dualdiff3d-difix" and parsed.timestamp == planned.stamp
-    assert sv.run_dir_of(planned, settings) == settings.runs_dir / "fern" / "dualdiff3d-difix" / planned.stamp
+    # The run trains as the registered method: ns-eval finds its datamanager by config.method_name (a benchmark
+    # label such as dualdiff3d-difix, or a preset name, is no registered method and made ns-eval fail).
+    assert parsed.method_name == "dualdiff3d" and parsed.timestamp == planned.stamp
+    assert sv.run_dir_of(planned, settings) == settings.runs_dir / "fern" / "dualdiff3d" / planned.stamp
 
 
 def test_resumed_command_trains_only_the_remaining_steps(tmp_path, configs):
