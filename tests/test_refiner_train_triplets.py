@@ -151,3 +151,42 @@ def test_merge_holds_out_whole_scenes_and_leaves_the_sources_alone(tmp_path):
     assert all(set(e["splits"]) == {"train"} for e in every["entries"])  # --eval-scenes with no name: all train
     with pytest.raises(TripletsError, match="not among the merged scenes"):
         merge_triplets([tmp_path / "a"], tmp_path / "bad", ["flower"])
+
+
+def test_leave_one_out_triplets_render_only_training_views_from_runs_without_them(tmp_path):
+    """Scene-adaptation data: each training view rendered by a run trained on the other training views only."""
+    from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices
+
+    config = _config(tmp_path / "loo", iterations=10)
+    config.view_counts = [3]
+    config.leave_one_out = True
+    manifest = read_manifest(make_triplets(config))
+    train = sparse_split_indices(NUM_IMAGES, SparseSplitConfig(num_train_views=3))["train"]
+    entries = manifest["entries"]
+    assert sorted(e["left_out_view"] for e in entries) == train
+    scene = Path(entries[0]["scene_path"])
+    images = sorted((scene / "images").iterdir())
+    for entry in entries:
+        v = entry["left_out_view"]
+        assert entry["view_indices"] == [v] and entry["splits"] == ["train"]
+        assert entry["train_indices"] == [i for i in train if i != v]  # the run never saw view v
+        assert entry["reference_indices"][0] in entry["train_indices"]
+        with np.load(Path(manifest["_root"]) / entry["file"]) as data:
+            target = data["target"][0]
+        assert np.array_equal(target, np.asarray(Image.open(images[v]).convert("RGB")))
+    assert not any(set(e["view_indices"]) & {0, 8} for e in entries)  # no test view is ever a target
+    # The run of the view left out trained on exactly the others (its split record says so).
+    split = json.loads(next((tmp_path / "loo" / "runs").rglob(f"*loo{train[0]}*/sparse_split.json")).read_text())
+    assert split["train"] == [i for i in train if i != train[0]]
+    assert len(TripletDataset(manifest["_root"], "train")) == 3
+
+
+def test_explicit_training_views_must_be_non_test_images():
+    from dualdiff3d_ns.data.errors import DataError
+    from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices
+
+    assert sparse_split_indices(10, SparseSplitConfig(train_views=[5, 2]))["train"] == [2, 5]
+    with pytest.raises(DataError, match="train_views"):
+        sparse_split_indices(10, SparseSplitConfig(train_views=[8, 2]))
+    with pytest.raises(DataError, match="train_views"):
+        sparse_split_indices(10, SparseSplitConfig(train_views=[]))

@@ -58,6 +58,10 @@ class SparseSplitConfig:
     validation: Literal["held-out", "train"] = "held-out"
     """Pool of the validation views. held-out: images that are neither test nor train (falls back to the training
     views, with a warning, when the scene has none left); train: the training views themselves."""
+    train_views: Optional[List[int]] = None
+    """Explicit training views (image indices, file order; none may be a test view) instead of `num_train_views`
+    spaced ones, e.g. a leave-one-out run on all training views but one (`dualdiff3d-make-triplets
+    --leave-one-out`). None = the protocol's uniformly spaced views."""
 
 
 def _spaced(pool: Sequence[int], n: int) -> List[int]:
@@ -88,7 +92,14 @@ def sparse_split_indices(num_images: int, config: SparseSplitConfig) -> Dict[str
             f"split.num_train_views={config.num_train_views}: must be between 1 and the {len(pool)} non-test images "
             f"available ({num_images} images, test = every {config.test_every}th)"
         )
-    train = _spaced(pool, config.num_train_views)
+    if config.train_views is not None:
+        train = sorted({int(i) for i in config.train_views})
+        bad = [i for i in train if i not in set(pool)]
+        if not train or bad:
+            raise DataError(f"split.train_views={list(config.train_views)}: need at least one view, each an image index "
+                            f"in [0, {num_images}) that is not a test view (every {config.test_every}th); bad: {bad}")
+    else:
+        train = _spaced(pool, config.num_train_views)
     held_out = [i for i in pool if i not in set(train)]
     val_pool = held_out if (config.validation == "held-out" and held_out) else train
     val = _spaced(val_pool, min(config.num_val_views, len(val_pool)))

@@ -66,6 +66,12 @@ class TripletsConfig:
     (e.g. --model-overrides pipeline.model.num_random 5000)."""
     seed: int = 0
     """machine.seed of the runs."""
+    leave_one_out: bool = False
+    """Scene-adaptation triplets instead (issue 11's adaptation): for each N and each training view v of the
+    N-view split, train on the other N - 1 views and render v alone; its ground truth is the real image v, its
+    reference the closest remaining training view. Only training views are ever rendered or read as targets, so
+    these triplets are legal training data for the scene itself (all marked "train"); one file per left-out view,
+    `<scene>-<N>views-loo<v>.npz`."""
     merge: List[Path] = field(default_factory=list)
     """Instead of training: merge these finished triplet folders into out_dir (their .npz files are copied), with
     the whole scenes named by eval_scenes held out for evaluation (None: each folder's own splits are kept). One
@@ -81,11 +87,12 @@ def scene_kind(scene: Path) -> str:
     raise TripletsError(f"{scene}: not a scene folder (expected poses_bounds.npy or transforms_train.json)")
 
 
-def _dataparser(scene: Path, num_views: int, config: TripletsConfig, num_images: int):
+def _dataparser(scene: Path, num_views: int, config: TripletsConfig, num_images: int,
+                train_views: Optional[List[int]] = None):
     from dualdiff3d_ns.data.sparse_split import SparseSplitConfig
 
     # Every non-test, non-train view becomes a "val" view, so test + val = all held-out views of the run.
-    split = SparseSplitConfig(num_train_views=num_views, num_val_views=max(1, num_images))
+    split = SparseSplitConfig(num_train_views=num_views, num_val_views=max(1, num_images), train_views=train_views)
     if scene_kind(scene) == "llff":
         from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 
@@ -112,16 +119,17 @@ def usable_view_counts(num_images: int, view_counts: List[int], test_every: int 
     return sorted({n for n in view_counts if 1 <= n <= non_test and n < num_images})
 
 
-def _train_run(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path):
-    """Train plain 3DGS on N views in-process; returns the trained pipeline."""
+def _train_run(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path,
+               train_views: Optional[List[int]] = None, timestamp: Optional[str] = None):
+    """Train plain 3DGS on N views (or exactly `train_views`) in-process; returns the trained pipeline."""
     from dualdiff3d_ns.method_configs import apply_overrides, build_trainer_config
 
     trainer_config = build_trainer_config("dualdiff3d-plain")
-    trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images)
+    trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images, train_views)
     trainer_config.pipeline.datamanager.data = scene
     trainer_config.output_dir = run_dir
     trainer_config.experiment_name = scene.name
-    trainer_config.timestamp = f"{num_views}views"
+    trainer_config.timestamp = timestamp or f"{num_views}views"
     trainer_config.max_num_iterations = config.iterations
     trainer_config.steps_per_save = config.iterations
     trainer_config.steps_per_eval_image = trainer_config.steps_per_eval_all_images = 10 ** 9
@@ -154,8 +162,10 @@ def split_indices(dataparser_config) -> Dict[str, List[int]]:
     return _indices(dataparser_config.setup().get_dataparser_outputs("train"))
 
 
-def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray], Dict[str, List[int]]]:
-    """Render every held-out view (test + val splits) of a trained run; pair it with its closest training view."""
+def render_triplets(pipeline, dataparser_config, only_views: Optional[List[int]] = None
+                    ) -> Tuple[Dict[str, np.ndarray], Dict[str, List[int]]]:
+    """Render every held-out view (test + val splits) of a trained run, or only the image indices `only_views`;
+    pair each with its closest training view."""
     from nerfstudio.data.datasets.base_dataset import InputDataset
 
     from dualdiff3d_ns.data.sparse_split import val_is_held_out
@@ -180,6 +190,8 @@ def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray],
         cameras = dataset.cameras
         closest = closest_training_views(cameras.camera_to_worlds, train_c2w)
         for j in range(len(dataset)):
+            if only_views is not None and view_ids[j] not in only_views:
+                continue
             camera = cameras[j : j + 1].to(device)
             with torch.no_grad():
                 rendered = model.get_outputs_for_camera(camera)["rgb"]
@@ -192,6 +204,8 @@ def render_triplets(pipeline, dataparser_config) -> Tuple[Dict[str, np.ndarray],
             arrays["reference_camera_to_worlds"].append(train_c2w[ref].float().numpy())
             arrays["view_indices"].append(view_ids[j])
             arrays["reference_indices"].append(indices["train"][ref])
+    if not arrays["rendered"]:
+        raise TripletsError(f"render_triplets: none of the views {only_views} is held out of the run ({indices})")
     stacked = {k: np.stack(v) for k, v in arrays.items()}
     stacked["view_indices"] = stacked["view_indices"].astype(np.int64)
     stacked["reference_indices"] = stacked["reference_indices"].astype(np.int64)
@@ -251,6 +265,10 @@ def make_triplets(config: TripletsConfig) -> Path:
         if not counts:
             raise TripletsError(f"{scene}: {num_images} images allow none of the view counts {config.view_counts}")
         for n in counts:
+            if config.leave_one_out:
+                entries += _leave_one_out_runs(scene, n, config, num_images, out_dir)
+                manifest = write_manifest(out_dir, entries, eval_scenes, config.iterations)
+                continue
             dp_config = _dataparser(scene, n, config, num_images)
             arrays = _reusable_triplets(out_dir / triplets_file_name(scene.name, n), config.iterations)
             if arrays is not None:
@@ -267,6 +285,30 @@ def make_triplets(config: TripletsConfig) -> Path:
             # After every run: an interrupted job leaves a usable manifest, and a rerun skips the finished runs.
             manifest = write_manifest(out_dir, entries, eval_scenes, config.iterations)
     return manifest
+
+
+def _leave_one_out_runs(scene: Path, n: int, config: TripletsConfig, num_images: int, out_dir: Path) -> List[Dict]:
+    """`TripletsConfig.leave_one_out` for one (scene, N): one run per training view; returns the manifest entries."""
+    train = split_indices(_dataparser(scene, n, config, num_images))["train"]
+    if len(train) < 2:
+        raise TripletsError(f"{scene}: leave-one-out needs >= 2 training views, the {n}-view split has {train}")
+    entries = []
+    for view in train:
+        rest = [i for i in train if i != view]
+        name = triplets_file_name(scene.name, n, left_out=view)
+        arrays = _reusable_triplets(out_dir / name, config.iterations)
+        if arrays is not None:
+            print(f"dualdiff3d-make-triplets: {scene.name}, {n} views without {view}: reusing {name}", flush=True)
+        else:
+            pipeline = _train_run(scene, len(rest), config, num_images, out_dir / "runs", train_views=rest,
+                                  timestamp=f"{n}views-loo{view}")
+            arrays, _ = render_triplets(pipeline, _dataparser(scene, len(rest), config, num_images, rest), [view])
+            arrays["iterations"] = np.asarray(config.iterations, dtype=np.int64)
+            del pipeline
+        # Only training views of the N-view split are rendered and read: all are the scene's own training data.
+        entries.append(write_triplets_file(out_dir, scene.name, n, arrays, ["train"] * len(arrays["rendered"]), rest,
+                                           scene, left_out=view))
+    return entries
 
 
 def assign_splits(scene: str, view_indices: List[int], test_indices: List[int], eval_scenes: List[str]) -> List[str]:
@@ -305,8 +347,8 @@ def merge_triplets(sources: List[Path], out_dir: Path, eval_scenes: Optional[Lis
     return write_manifest(out_dir, entries, list(eval_scenes or []), iterations.pop() if len(iterations) == 1 else -1)
 
 
-def triplets_file_name(scene: str, num_train_views: int) -> str:
-    return f"{scene}-{num_train_views}views.npz"
+def triplets_file_name(scene: str, num_train_views: int, left_out: Optional[int] = None) -> str:
+    return f"{scene}-{num_train_views}views.npz" if left_out is None else f"{scene}-{num_train_views}views-loo{left_out}.npz"
 
 
 def _reusable_triplets(path: Path, iterations: int) -> Optional[Dict[str, np.ndarray]]:
@@ -324,19 +366,21 @@ def _reusable_triplets(path: Path, iterations: int) -> Optional[Dict[str, np.nda
 
 
 def write_triplets_file(out_dir: Path, scene: str, num_train_views: int, arrays: Dict[str, np.ndarray],
-                        splits: List[str], train_indices: List[int], scene_path: Optional[Path] = None) -> Dict[str, Any]:
-    """Write `<scene>-<N>views.npz` into out_dir; returns its manifest entry."""
+                        splits: List[str], train_indices: List[int], scene_path: Optional[Path] = None,
+                        left_out: Optional[int] = None) -> Dict[str, Any]:
+    """Write `<scene>-<N>views.npz` (`-loo<v>` for a leave-one-out run) into out_dir; returns its manifest entry."""
     missing = [k for k in ARRAYS if k not in arrays]
     if missing:
         raise TripletsError(f"triplets of {scene} ({num_train_views} views): missing arrays {missing}")
     if len(splits) != len(arrays["rendered"]) or set(splits) - {"train", "eval"}:
         raise TripletsError(f"triplets of {scene}: need one 'train'/'eval' split per triplet, got {splits}")
-    file = triplets_file_name(scene, num_train_views)
+    file = triplets_file_name(scene, num_train_views, left_out)
     write_npz(Path(out_dir) / file, arrays)
     return {
         "scene": scene,
         "scene_path": str(scene_path) if scene_path is not None else None,
         "num_train_views": int(num_train_views),
+        "left_out_view": left_out,
         "file": file,
         "num_triplets": int(len(splits)),
         "image_size": [int(arrays["rendered"].shape[1]), int(arrays["rendered"].shape[2])],
