@@ -15,7 +15,6 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Dict, List, Union
 
-import torch
 import yaml
 
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
@@ -26,20 +25,17 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
+from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.model import DualDiff3DModelConfig
+from dualdiff3d_ns.paper import PLAIN_ITERATIONS, TOTAL_ITERATIONS
+from dualdiff3d_ns.rro.datamanager import RRODatamanagerConfig
+from dualdiff3d_ns.torch_utils import default_device
 
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs"
 """The repository's top-level ``configs/`` (the package is installed editable from its checkout, see README);
 any other preset file is given by path."""
 
-PAPER_ITERATIONS = 60_000
-"""30k plain iterations + 30k with a refinement round every 2k (paper §Implementation Details)."""
-
-
-def _default_device() -> str:
-    # nerfstudio defaults to cuda and fails on machines without a driver; this plugin trains anywhere.
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def _optimizers(decay_steps: int) -> Dict[str, Dict[str, Any]]:
@@ -76,24 +72,18 @@ def build_trainer_config(method_name: str) -> TrainerConfig:
         steps_per_eval_batch=0,
         steps_per_save=2000,
         steps_per_eval_all_images=5000,
-        max_num_iterations=PAPER_ITERATIONS,
+        max_num_iterations=TOTAL_ITERATIONS,
         mixed_precision=False,
         pipeline=VanillaPipelineConfig(datamanager=datamanager, model=DualDiff3DModelConfig()),
-        optimizers=_optimizers(decay_steps=PAPER_ITERATIONS // 2),
+        optimizers=_optimizers(decay_steps=PLAIN_ITERATIONS),
         viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
         vis="viewer",
-        machine=MachineConfig(device_type=_default_device()),
+        machine=MachineConfig(device_type=default_device().type),
     )
 
 
-def _rro_datamanager(base: FullImageDatamanagerConfig) -> FullImageDatamanagerConfig:
-    """The RRO loop's datamanager (pseudo-view pool + refinement rounds) when the rro package provides it."""
-    try:
-        from dualdiff3d_ns.rro.datamanager import RRODatamanagerConfig
-    except ModuleNotFoundError as err:  # the RRO loop is not in this build: dualdiff3d trains like dualdiff3d-plain
-        if err.name != "dualdiff3d_ns.rro.datamanager":
-            raise
-        return base
+def _rro_datamanager(base: FullImageDatamanagerConfig) -> RRODatamanagerConfig:
+    """The RRO loop's datamanager (pseudo-view pool + refinement rounds) with every field of `base`."""
     fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base) if f.init and f.name != "_target"}
     return RRODatamanagerConfig(**fields)
 
@@ -109,7 +99,7 @@ dualdiff3d_plain = MethodSpecification(
 
 
 # ---------------------------------------------------------------------- presets
-class PresetError(ValueError):
+class PresetError(DualDiff3DError, ValueError):
     """A preset file is missing or names a field the config does not have."""
 
 

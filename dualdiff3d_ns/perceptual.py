@@ -21,6 +21,8 @@ from typing import Dict, Iterable, Literal, Optional, Tuple
 import numpy as np
 import torch
 
+from dualdiff3d_ns.errors import DualDiff3DError
+
 Backbone = Literal["alexnet", "vgg16"]
 
 WEIGHTS_ENV = "DUALDIFF3D_WEIGHTS_DIR"
@@ -49,7 +51,7 @@ _CLASSIFIER_SHAPES: Dict[str, Dict[str, Tuple[int, ...]]] = {
 }
 
 
-class MissingWeightsError(FileNotFoundError):
+class MissingWeightsError(DualDiff3DError, FileNotFoundError):
     """The ImageNet backbone is neither cached nor convertible from a local npz file."""
 
 

@@ -11,8 +11,8 @@ import pytest
 import torch
 from PIL import Image
 
-from dualdiff3d_ns.refiner.train import TripletDataset, TripletsConfig, TripletsError, make_triplets, read_manifest
-from dualdiff3d_ns.refiner.train.triplets import usable_view_counts
+from dualdiff3d_ns.jobs.make_triplets import TripletsConfig, make_triplets, usable_view_counts
+from dualdiff3d_ns.refiner.train import TripletDataset, TripletsError, read_manifest
 
 torch.set_num_threads(1)
 
@@ -112,7 +112,7 @@ def test_a_rerun_reuses_finished_runs_and_rewrites_the_same_manifest(triplets, m
     def no_training(*args, **kwargs):
         raise AssertionError("a finished run was trained again")
 
-    monkeypatch.setattr("dualdiff3d_ns.refiner.train.triplets._train_run", no_training)
+    monkeypatch.setattr("dualdiff3d_ns.jobs.make_triplets._train_run", no_training)
     assert make_triplets(_config(manifest_path.parent)) == manifest_path
     assert json.loads(manifest_path.read_text()) == before
     # Other settings (here: iterations) make the stored renders stale: those runs are made again.

@@ -13,6 +13,7 @@ from typing import Dict, Optional, Tuple
 from torch import Tensor
 from typing_extensions import Literal
 
+from .errors import RasterizeBackendError, RasterizeInputError
 from .gsplat_backend import gsplat_available, rasterize_gsplat
 from .torch_backend import TorchRasterConfig, TorchRasterInputError, rasterize_torch
 
@@ -23,18 +24,11 @@ __all__ = [
     "TorchRasterConfig",
     "RasterizeInputError",
     "RasterizeBackendError",
+    "TorchRasterInputError",
 ]
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 RASTERIZE_MODES = ("classic", "antialiased")
-
-
-class RasterizeInputError(TorchRasterInputError):
-    """A rasterization() argument has the wrong shape or value."""
-
-
-class RasterizeBackendError(ValueError):
-    """The requested rasterizer backend cannot run on these tensors / this machine."""
 
 
 def select_backend(backend: str, device_type: str) -> str:

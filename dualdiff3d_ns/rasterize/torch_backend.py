@@ -30,6 +30,8 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from .errors import RasterizeInputError
+
 # gsplat's compositing constants (rasterize_to_pixels_fwd.cu).
 ALPHA_MAX = 0.999  # alpha clamp; gsplat 1.4.0 uses 0.999 (the Inria rasterizer used 0.99)
 ALPHA_MIN = 1.0 / 255.0  # Gaussians below this alpha at a pixel are skipped
@@ -64,8 +66,8 @@ def _below(value: float, dtype: torch.dtype) -> float:
     return torch.nextafter(v, torch.zeros_like(v)).item()
 
 
-class TorchRasterInputError(ValueError):
-    """An argument the pure-torch rasterizer cannot handle."""
+class TorchRasterInputError(RasterizeInputError):
+    """An argument the pure-torch rasterizer cannot handle (a RasterizeInputError of this backend)."""
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from .loading import (
     export_difix_folder,
     load_difix,
     load_refiner,
+    looks_like_hub_id,
     save_refiner,
 )
 from .model import AppearanceFeatures, DualDiffRefiner, RefinerInputError
@@ -34,6 +35,7 @@ __all__ = [
     "export_difix_folder",
     "load_difix",
     "load_refiner",
+    "looks_like_hub_id",
     "save_refiner",
     "set_saa_processors",
 ]

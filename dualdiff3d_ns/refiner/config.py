@@ -13,6 +13,8 @@ from typing import Any
 
 import torch
 
+from dualdiff3d_ns.errors import DualDiff3DError
+
 # diffusers `UNet2DConditionModel` config of sd-turbo (= SD 2.1 layout; `attention_head_dim` holds head counts).
 SD_TURBO_UNET_CONFIG: dict[str, Any] = {
     "sample_size": 64,
@@ -142,7 +144,7 @@ MODES = ("dualdiff", "difix")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
-class RefinerConfigError(ValueError):
+class RefinerConfigError(DualDiff3DError, ValueError):
     """A DualDiffConfig field (or a config.json written from one) has a value the refiner cannot use."""
 
 

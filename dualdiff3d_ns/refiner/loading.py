@@ -24,6 +24,8 @@ from typing import Any
 
 import torch
 
+from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.torch_utils import default_device
 from .config import DualDiffConfig
 from .model import PROMPT_TOKENS, DualDiffRefiner
 from .vae import LORA_ADAPTER
@@ -32,7 +34,7 @@ FORMAT_TAG = "dualdiff3d-refiner"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-# Hook for the trained small default checkpoint a later issue ships (our format); used by load_refiner(None).
+# The shipped default checkpoint (our format, package data); what load_refiner(None) loads.
 DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights" / "default"
 
 DIFIX_FOLDER_LAYOUT = (
@@ -57,19 +59,15 @@ _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _LORA_KEY = re.compile(r"^(?P<module>.+)\.lora_(?P<ab>[AB])(?:\.(?P<adapter>[^.]+))?\.weight$")
 
 
-class RefinerWeightsError(ValueError):
+class RefinerWeightsError(DualDiff3DError, ValueError):
     """A weights file or folder exists but is not in a layout the refiner can load."""
 
 
-class RefinerWeightsNotFoundError(FileNotFoundError):
+class RefinerWeightsNotFoundError(DualDiff3DError, FileNotFoundError):
     """A weights path (or a file it must contain) does not exist."""
 
 
 # ---------------------------------------------------------------------------------------------- building
-def _default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def build_refiner(
     config: DualDiffConfig | None = None, device: torch.device | str | None = None, seed: int = 0, **overrides
 ) -> DualDiffRefiner:
@@ -80,7 +78,7 @@ def build_refiner(
     config = config or DualDiffConfig()
     if overrides:
         config = config.replace(**overrides)
-    device = torch.device(device) if device is not None else _default_device()
+    device = torch.device(device) if device is not None else default_device()
     fork_devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=fork_devices):
         torch.manual_seed(seed)
@@ -438,13 +436,20 @@ def _load_difix_pkl(path: Path, device, overrides: dict, base_model: Path | None
     return refiner.finalize(device)
 
 
+def looks_like_hub_id(path: str | os.PathLike) -> bool:
+    """Whether a weights path that does not exist locally is read as a Hugging Face hub id ("owner/name"): the one
+    rule every caller (the loader, the RRO datamanager's start-up check) applies."""
+    text = str(path)
+    return bool(_HUB_ID.match(text)) and not text.startswith((".", "~"))
+
+
 def _resolve(path: str | os.PathLike, local_files_only: bool | None, what: str) -> Path:
     """A local path as is; a hub id downloaded (online) or one clear error (offline / not found)."""
     local = Path(path).expanduser()
     if local.exists():
         return local
     text = str(path)
-    if not _HUB_ID.match(text) or text.startswith((".", "~")):
+    if not looks_like_hub_id(text):
         raise RefinerWeightsNotFoundError(f"{what} not found: {text}")
     if local_files_only is None:
         local_files_only = os.environ.get("HF_HUB_OFFLINE", "").lower() in ("1", "true", "yes", "on")
@@ -481,7 +486,7 @@ def load_difix(
     base_model: sd-turbo (or Difix) folder / hub id with vae/ and text_encoder/ + tokenizer/ (needed for a .pkl).
     overrides: DualDiffConfig fields (mode, noise_strength, ...).
     """
-    device = torch.device(device) if device is not None else _default_device()
+    device = torch.device(device) if device is not None else default_device()
     resolved = _resolve(path, local_files_only, "Difix weights")
     base = _resolve(base_model, local_files_only, "base model") if base_model is not None else None
     if resolved.is_file():
@@ -509,7 +514,7 @@ def load_refiner(
     """
     if mode is not None:
         overrides["mode"] = mode
-    device = torch.device(device) if device is not None else _default_device()
+    device = torch.device(device) if device is not None else default_device()
     if path is None:
         if _is_our_checkpoint(DEFAULT_WEIGHTS_DIR):
             return _load_ours(DEFAULT_WEIGHTS_DIR, device, overrides)

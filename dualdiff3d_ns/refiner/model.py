@@ -20,6 +20,7 @@ from diffusers.models.autoencoders.vae import DiagonalGaussianDistribution
 from diffusers.utils.torch_utils import randn_tensor
 from torch import nn
 
+from dualdiff3d_ns.errors import DualDiff3DError
 from .attention import SAAStore, attn1_layers, set_saa_processors
 from .config import DualDiffConfig
 from .cuda_graphs import UNetGraphs
@@ -29,7 +30,7 @@ from .vae import SkipAutoencoder, init_kwargs
 PROMPT_TOKENS = 77  # CLIP context length: Difix pads/truncates its prompt to 77 tokens
 
 
-class RefinerInputError(ValueError):
+class RefinerInputError(DualDiff3DError, ValueError):
     """Images passed to the refiner have the wrong shape, batch or value range."""
 
 
@@ -131,23 +132,6 @@ class DualDiffRefiner(nn.Module):
     def reset_cuda_graphs(self) -> None:
         """Drop captured graphs (needed after replacing parameter tensors, e.g. loading other weights)."""
         self._graphs = UNetGraphs() if self.config.cuda_graph else None
-
-    def compile_modules(self, unet: bool = True, decoder: bool = False, encoder: bool = False, **compile_kwargs):
-        """torch.compile the UNets / VAE decoder / encoder in place (state-dict keys unchanged)."""
-        if unet:
-            self.structure_unet.compile(**compile_kwargs)
-            if self.appearance_unet is not None:
-                self.appearance_unet.compile(**compile_kwargs)
-        if decoder:
-            self.vae.decoder.compile(**compile_kwargs)
-        if encoder:
-            self.vae.encoder.compile(**compile_kwargs)
-
-    def save(self, path) -> None:
-        """Write our checkpoint format (config.json + model.safetensors); see `save_refiner`."""
-        from .loading import save_refiner
-
-        save_refiner(self, path)
 
     # ------------------------------------------------------------------ contexts
     def _autocast(self):

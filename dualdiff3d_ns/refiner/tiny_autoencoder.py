@@ -24,6 +24,7 @@ import torch
 from diffusers.models.autoencoders.vae import DiagonalGaussianDistribution
 from torch import nn
 
+from dualdiff3d_ns.errors import DualDiff3DError
 from .vae import DecoderLoRA, _add_per_group
 
 TINY_AUTOENCODER_CLASS = "TinyAutoencoder"
@@ -35,7 +36,7 @@ POOL_BLOCKS = {"encoder": (11, 12, 13), "decoder": (3, 4, 5)}
 """Sequential indices of the blocks with TAEF2's pool branch (the three at 1/8 resolution)."""
 
 
-class TinyAutoencoderWeightsError(ValueError):
+class TinyAutoencoderWeightsError(DualDiff3DError, ValueError):
     """A tiny-autoencoder weights file is missing, unreadable or not of the expected layout (the message says which)."""
 
 

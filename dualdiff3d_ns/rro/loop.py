@@ -27,6 +27,7 @@ from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.rro.cdw import ConfidenceWeighting, CDWResult
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.pool import PseudoViewPool
@@ -35,7 +36,7 @@ from dualdiff3d_ns.rro.rollback import RollbackCache, rebind_optimizers
 from dualdiff3d_ns.rro.schedule import RROSchedule, ValidationMonitor
 
 
-class NonFiniteRefinement(RuntimeError):
+class NonFiniteRefinement(DualDiff3DError, RuntimeError):
     """The refiner (or the render it was given) produced NaN / inf: the round is skipped."""
 
 

@@ -22,12 +22,14 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 
+from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.torch_utils import default_device
 from .triplets import TripletDataset, TripletsError
 
 DEGRADED = "degraded (rendered)"
 
 
-class EvalConfigError(ValueError):
+class EvalConfigError(DualDiff3DError, ValueError):
     """A `--refiners` entry or another RefinerEvalConfig field is unusable (the message names it)."""
 
 
@@ -114,8 +116,7 @@ def evaluate(config: RefinerEvalConfig) -> Dict[str, Any]:
 
     refiners = parse_refiners(config.refiners)
     dataset = TripletDataset(config.triplets, config.split)
-    device = torch.device(config.device) if config.device else torch.device("cuda" if torch.cuda.is_available()
-                                                                            else "cpu")
+    device = torch.device(config.device) if config.device else default_device()
     metrics = Metrics(device)
     example_ids = sorted({round(i * (len(dataset) - 1) / max(config.num_examples - 1, 1))
                           for i in range(min(config.num_examples, len(dataset)))})

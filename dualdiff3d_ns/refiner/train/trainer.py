@@ -21,6 +21,9 @@ from typing import Dict, List, Literal, Optional
 import torch
 import torch.distributed as dist
 
+from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.paper import REFINER_TRAIN_STEPS
+from dualdiff3d_ns.torch_utils import default_device
 from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
 from ..model import DualDiffRefiner
 from .forward import TrainableAutoencoder, TrainableRefiner
@@ -31,7 +34,7 @@ STATE_FILE = "trainer_state.pt"
 REFINER_DIR = "refiner"
 
 
-class TrainConfigError(ValueError):
+class TrainConfigError(DualDiff3DError, ValueError):
     """A RefinerTrainConfig field or a checkpoint to resume from is unusable (the message names it)."""
 
 
@@ -81,7 +84,7 @@ class RefinerTrainConfig:
     """Max global gradient norm (Difix: 1.0); <= 0 disables clipping."""
     batch_size: int = 8
     """Global batch size (paper 8), split evenly over the DDP ranks."""
-    max_steps: int = 10_000
+    max_steps: int = REFINER_TRAIN_STEPS
     """Optimizer steps (paper 10k); 0 writes the initial refiner to final/ (e.g. the untrained TAEF2 layout, which
     is its pretrained autoencoder: the "autoencoder-only" row of an evaluation)."""
     crop_size: int = 512
@@ -200,12 +203,7 @@ class RefinerTrainer:
         if config.batch_size % self.dist.world_size:
             raise TrainConfigError(f"RefinerTrainConfig.batch_size {config.batch_size} is not divisible by the "
                                    f"{self.dist.world_size} ranks")
-        if config.device is not None:
-            self.device = torch.device(config.device)
-        elif torch.cuda.is_available():
-            self.device = torch.device("cuda", self.dist.local_rank)
-        else:
-            self.device = torch.device("cpu")
+        self.device = torch.device(config.device) if config.device is not None else default_device(self.dist.local_rank)
         self.dataset = TripletDataset(config.triplets, "train")
         try:
             self.eval_dataset: Optional[TripletDataset] = TripletDataset(config.triplets, "eval")
