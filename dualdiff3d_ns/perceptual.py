@@ -66,14 +66,10 @@ def _candidate_weight_dirs(weights_dir: Optional[Path]) -> Iterable[Path]:
         return
     if os.environ.get(WEIGHTS_ENV):
         yield Path(os.environ[WEIGHTS_ENV])
-    # A source checkout sits beside ../shared (dev machines and CI).
-    yield Path(__file__).resolve().parents[2] / "shared" / "weights"
-    yield Path.cwd().resolve().parent / "shared" / "weights"
-    yield Path.cwd() / "shared" / "weights"
 
 
 def find_npz(backbone: Backbone, weights_dir: Optional[Path] = None) -> Optional[Path]:
-    """First existing ``lpips_<backbone>.npz`` among the explicit dir, $DUALDIFF3D_WEIGHTS_DIR and ../shared/weights."""
+    """``lpips_<backbone>.npz`` in the explicit dir, else in $DUALDIFF3D_WEIGHTS_DIR; None when neither holds it."""
     for folder in _candidate_weight_dirs(weights_dir):
         path = folder / _NPZ_FILES[backbone]
         if path.is_file():
@@ -109,7 +105,7 @@ def ensure_backbone(backbone: Backbone, weights_dir: Optional[Path] = None) -> P
         raise MissingWeightsError(
             f"{backbone} ImageNet weights for LPIPS are missing: no {target} and no {_NPZ_FILES[backbone]} in "
             f"[{searched}]. Provide one of them: copy torchvision's {_CACHE_FILES[backbone]} to {target.parent}, "
-            f"or set {WEIGHTS_ENV} to a folder holding {_NPZ_FILES[backbone]} (e.g. ../shared/weights)."
+            f"or set {WEIGHTS_ENV} to a folder holding {_NPZ_FILES[backbone]} (torchvision's features converted to npz)."
         )
     state = torchvision_state_dict(npz, backbone)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -144,7 +140,7 @@ def main(argv: Optional[list] = None) -> int:
         prog="dualdiff3d-seed-weights",
         description="Seed torchvision's hub cache with the AlexNet / VGG16 backbones LPIPS needs, from local npz files.",
     )
-    parser.add_argument("--weights-dir", type=Path, default=None, help=f"folder with lpips_*.npz (default ${WEIGHTS_ENV} or ../shared/weights)")
+    parser.add_argument("--weights-dir", type=Path, default=None, help=f"folder with lpips_*.npz (default ${WEIGHTS_ENV})")
     parser.add_argument("--backbones", nargs="+", default=["alexnet", "vgg16"], choices=["alexnet", "vgg16"])
     args = parser.parse_args(argv)
     try:

@@ -20,6 +20,9 @@ SHARED = REPO.parent / "shared"
 os.environ.setdefault("DUALDIFF3D_TEST_TORCH_HOME", tempfile.mkdtemp(prefix="dualdiff3d-torch-home-"))
 os.environ["TORCH_HOME"] = os.environ["DUALDIFF3D_TEST_TORCH_HOME"]
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
+# The offline LPIPS backbones (converted npz files) of ../shared, as a user without network provides them.
+if (SHARED / "weights").is_dir():
+    os.environ.setdefault("DUALDIFF3D_WEIGHTS_DIR", str(SHARED / "weights"))
 # torch >= 2.6 refuses nerfstudio checkpoints without this (ns-eval, ns-viewer, --load-dir).
 os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
 

@@ -1,7 +1,7 @@
 """DualDiff refiner configuration (paper §DualDiff): one dataclass plus the SD-Turbo and tiny layouts.
 
 The SD-Turbo dicts are the diffusers configs of `stabilityai/sd-turbo` (SD 2.1 layout, see
-../shared/docs/difix_facts.md §1), embedded so that random full-size models can be built offline.
+the model cards of stabilityai/sd-turbo and nvidia/difix), embedded so that random full-size models can be built offline.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Building, saving and loading DualDiff refiners (paper §DualDiff: both branches initialised from Difix).
 
-Formats read (../shared/docs/difix_facts.md §2):
+Formats read (the Difix layouts as released by nv-tlabs/Difix3D; docs/refiner.md):
 - our checkpoint: a folder with `config.json` ({"format": "dualdiff3d-refiner", "config": DualDiffConfig}) and
   `model.safetensors` (state dict of DualDiffRefiner, incl. the cached prompt embedding); bit-exact round trip;
 - a Difix diffusers folder (`nvidia/difix`, `nvidia/difix_ref`): unet/, vae/ (skips + LoRA, merged or not),

@@ -2,7 +2,7 @@
 
 Built from diffusers' `AutoencoderKL`: its encoder/decoder children are re-hosted in two small modules whose
 forward runs the same pieces but keeps each encoder down block's input and adds it, through a 1x1 conv scaled by
-gamma, before the matching decoder up block (Difix's skip wiring, ../shared/docs/difix_facts.md §1). Module names
+gamma, before the matching decoder up block (Difix's skip wiring, nv-tlabs/Difix3D src/model.py; docs/refiner.md). Module names
 stay diffusers', so the state dict keys are Difix's: `encoder.*`, `decoder.*`, `decoder.skip_conv_{1..n}`,
 `quant_conv`, `post_quant_conv`; LoRA (peft, adapter "vae_skip") renames each target's weight to
 `<name>.base_layer.weight` and adds `<name>.lora_A.vae_skip.weight` / `<name>.lora_B.vae_skip.weight`.
