@@ -25,6 +25,7 @@ import tyro
 from PIL import Image
 
 from dualdiff3d_ns.data.errors import DataError
+from dualdiff3d_ns.rasterize import rasterization
 
 
 @dataclass
@@ -203,8 +204,6 @@ def opencv_to_llff_rows(c2w: np.ndarray, height: int, width: int, focal: float, 
 def render_views(gaussians: Dict[str, torch.Tensor], c2w: np.ndarray, K: np.ndarray, width: int, height: int,
                  progress: bool = True) -> np.ndarray:
     """uint8 images [N, H, W, 3] of the scene from every camera, with our rasterizer's torch backend."""
-    from dualdiff3d_ns.rasterize import rasterization
-
     images = []
     Ks = torch.from_numpy(K).float()[None]
     for i, pose in enumerate(c2w):

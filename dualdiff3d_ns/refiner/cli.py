@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 
 from .config import MODES
+from .loading import load_refiner
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -58,9 +59,7 @@ def _write_image(tensor, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        import torch
-
-        from .loading import load_refiner
+        import torch  # here, not at the top: `--help` answers without loading torch
 
         if args.num_samples < 1:
             raise ValueError(f"--num-samples must be >= 1, got {args.num_samples}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 
@@ -140,7 +140,9 @@ SIZE_PRESETS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "tiny": (TINY_UNET_CONFIG, TINY_VAE_CONFIG),
 }
 
-MODES = ("dualdiff", "difix")
+RefinerMode = Literal["dualdiff", "difix"]
+"""The refiner's two modes: the two-branch DualDiff (SAA) and Difix-mode (one branch, the ablation)."""
+MODES = get_args(RefinerMode)
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
@@ -152,7 +154,7 @@ class RefinerConfigError(DualDiff3DError, ValueError):
 class DualDiffConfig:
     """DualDiff refiner (paper §DualDiff). Defaults are the paper's / Difix's released settings."""
 
-    mode: str = "dualdiff"
+    mode: RefinerMode = "dualdiff"
     """"dualdiff": structure + appearance branch joined by SAA; "difix": the structure branch alone (ablation)."""
     difix_reference: bool = False
     """Difix-mode only: mix the reference by joint self-attention over both views, as Difix's mv_unet

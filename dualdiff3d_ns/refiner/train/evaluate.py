@@ -21,10 +21,13 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 import torch
+import tyro
 
 from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.torch_utils import default_device
-from .triplets import TripletDataset, TripletsError
+from ..loading import load_refiner
+from .triplets import TripletDataset
 
 DEGRADED = "degraded (rendered)"
 
@@ -87,8 +90,6 @@ class Metrics:
         from torchmetrics.image import PeakSignalNoiseRatio
         from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
-        from dualdiff3d_ns.perceptual import ensure_backbone
-
         ensure_backbone("alexnet")
         self.psnr = PeakSignalNoiseRatio(data_range=1.0).to(device)
         self.ssim = SSIM(data_range=1.0, size_average=True, channel=3).to(device)
@@ -112,7 +113,6 @@ def _summary(rows: List[Dict[str, float]]) -> Dict[str, float]:
 
 def evaluate(config: RefinerEvalConfig) -> Dict[str, Any]:
     """Metrics of the degraded renders and of every refiner on `config.split` triplets; writes what is asked."""
-    from .. import load_refiner
 
     refiners = parse_refiners(config.refiners)
     dataset = TripletDataset(config.triplets, config.split)
@@ -195,16 +195,10 @@ def write_grid(path: Path, rows: List[List[torch.Tensor]]) -> None:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Console script `dualdiff3d-eval-refiner`."""
-    import tyro
-
-    from ..config import RefinerConfigError
-    from ..loading import RefinerWeightsError, RefinerWeightsNotFoundError
-
     config = tyro.cli(RefinerEvalConfig, args=argv)
     try:
         results = evaluate(config)
-    except (EvalConfigError, TripletsError, RefinerConfigError, RefinerWeightsError,
-            RefinerWeightsNotFoundError) as err:
+    except DualDiff3DError as err:  # config, triplets, weights
         print(f"dualdiff3d-eval-refiner: error: {err}", file=sys.stderr)
         return 2
     print(markdown(results))

@@ -20,11 +20,13 @@ from typing import Dict, List, Literal, Optional
 
 import torch
 import torch.distributed as dist
+import tyro
 
 from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.paper import REFINER_TRAIN_STEPS
 from dualdiff3d_ns.torch_utils import default_device
 from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
+from ..config import RefinerMode
 from ..model import DualDiffRefiner
 from .forward import TrainableAutoencoder, TrainableRefiner
 from .losses import RefinerLoss, RefinerLossConfig
@@ -66,7 +68,7 @@ class RefinerTrainConfig:
     idea of ControlNet and of Difix's skips). No effect with init_weights."""
     kl_weight: float = 1e-6
     """Autoencoder stage: weight of the posterior's KL divergence to N(0, I) (SD's VAE: 1e-6)."""
-    mode: Literal["dualdiff", "difix"] = "dualdiff"
+    mode: RefinerMode = "dualdiff"
     """Train both branches with SAA (dualdiff) or the structure branch alone (difix, ablation)."""
     base_model: Optional[Path] = None
     """sd-turbo folder, needed when init_weights is a Difix training .pkl."""
@@ -471,18 +473,11 @@ class RefinerTrainer:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Console script `dualdiff3d-train-refiner` (also under `torchrun --nproc-per-node G -m ...`)."""
-    import tyro
-
-    from ..config import RefinerConfigError
-    from ..loading import RefinerWeightsError, RefinerWeightsNotFoundError
-    from ..tiny_autoencoder import TinyAutoencoderWeightsError
-
     config = tyro.cli(RefinerTrainConfig, args=argv)
     try:
         trainer = RefinerTrainer(config)
         last = trainer.train()
-    except (TrainConfigError, TripletsError, RefinerConfigError, RefinerWeightsError,
-            RefinerWeightsNotFoundError, TinyAutoencoderWeightsError) as err:
+    except DualDiff3DError as err:  # config, triplets, weights (RefinerWeightsError, TinyAutoencoderWeightsError, ...)
         print(f"dualdiff3d-train-refiner: error: {err}", file=sys.stderr)
         return 2
     finally:
