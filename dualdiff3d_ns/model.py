@@ -19,6 +19,7 @@ from gsplat.strategy import DefaultStrategy
 from pytorch_msssim import SSIM
 
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.models.splatfacto import (
     SplatfactoModel,
     SplatfactoModelConfig,
@@ -30,6 +31,7 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.rasterize import rasterization
 
@@ -188,11 +190,7 @@ class DualDiff3DModel(SplatfactoModel):
             if bound["done"] or optimizers is None:
                 return
             bound["done"] = True
-            from dualdiff3d_ns.rro.rollback import rebind_optimizers
-
             rebind_optimizers(self.gauss_params, optimizers)
-
-        from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 
         return [TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], rebind_after_load)] + callbacks
 

@@ -18,22 +18,9 @@ from typing import Any, Dict, Mapping, MutableMapping, Optional, Union
 import torch
 from torch import Tensor
 
+from dualdiff3d_ns.gaussian_optimizers import optimizer_dict, rebind_optimizers, single_param
+
 OptimizerDict = Mapping[str, torch.optim.Optimizer]
-
-
-def _optimizer_dict(optimizers: Any) -> Dict[str, torch.optim.Optimizer]:
-    """Accept nerfstudio's ``Optimizers`` (its ``.optimizers`` dict) or a plain name -> torch optimizer mapping."""
-    return dict(getattr(optimizers, "optimizers", optimizers))
-
-
-def _single_param(optimizer: torch.optim.Optimizer, name: str) -> torch.nn.Parameter:
-    groups = optimizer.param_groups
-    if len(groups) != 1 or len(groups[0]["params"]) != 1:
-        raise ValueError(
-            f"optimizer '{name}' must hold exactly one parameter (gsplat's convention, one optimizer per Gaussian "
-            f"attribute); it has {[len(g['params']) for g in groups]} in {len(groups)} group(s)"
-        )
-    return groups[0]["params"][0]
 
 
 def _copy(value: Any, device: Optional[Union[str, torch.device]]) -> Any:
@@ -45,34 +32,6 @@ def _copy(value: Any, device: Optional[Union[str, torch.device]]) -> Any:
     if isinstance(value, (list, tuple)):
         return type(value)(_copy(v, device) for v in value)
     return value
-
-
-def rebind_optimizers(gauss_params: MutableMapping[str, torch.nn.Parameter], optimizers: Any) -> int:
-    """Point each Gaussian optimizer at the live Parameter of the same name, moving its state along.
-
-    Needed whenever Parameters were replaced outside gsplat's ops — e.g. splatfacto's ``load_state_dict`` builds new
-    Parameters after the trainer has created its optimizers, so a resumed run would otherwise optimise orphans.
-    Returns the number of optimizers re-pointed (0 when everything already matched).
-    """
-    opt = _optimizer_dict(optimizers)
-    changed = 0
-    for name, param in gauss_params.items():
-        if name not in opt:
-            continue
-        optimizer = opt[name]
-        old = _single_param(optimizer, name)
-        if old is param:
-            continue
-        state = optimizer.state.pop(old, None)
-        optimizer.param_groups[0]["params"] = [param]
-        if state:
-            optimizer.state[param] = state
-        changed += 1
-    if hasattr(optimizers, "parameters") and isinstance(optimizers.parameters, dict):
-        for name, param in gauss_params.items():
-            if name in optimizers.parameters:
-                optimizers.parameters[name] = [param]  # nerfstudio clips gradients through this list
-    return changed
 
 
 class RollbackCache:
@@ -96,14 +55,14 @@ class RollbackCache:
         round_idx: int,
     ) -> None:
         """Cache deep copies of the Gaussians, their Adam state and the strategy state (replaces any earlier cache)."""
-        opt = _optimizer_dict(optimizers)
+        opt = optimizer_dict(optimizers)
         device = self.storage_device
         params, optim_states, requires_grad, devices = {}, {}, {}, {}
         for name, param in gauss_params.items():
             params[name] = _copy(param.data, device)
             requires_grad[name] = bool(param.requires_grad)
             if name in opt:
-                live = _single_param(opt[name], name)
+                live = single_param(opt[name], name)
                 if live is not param:
                     raise RuntimeError(
                         f"optimizer '{name}' does not hold the model's Parameter '{name}': call rebind_optimizers first"
@@ -138,12 +97,12 @@ class RollbackCache:
             raise RuntimeError("no rollback_state cached: snapshot() must run before restore()")
         cached = self.rollback_state
         device = torch.device(cached["param_device"])
-        opt = _optimizer_dict(optimizers)
+        opt = optimizer_dict(optimizers)
         for name, value in cached["gauss_params"].items():
             new = torch.nn.Parameter(value.to(device, copy=True), requires_grad=cached["requires_grad"][name])
             if name in opt:
                 optimizer = opt[name]
-                old = _single_param(optimizer, name)
+                old = single_param(optimizer, name)
                 optimizer.state.pop(old, None)
                 optimizer.param_groups[0]["params"] = [new]
                 state = cached["optimizer_states"].get(name, {})
