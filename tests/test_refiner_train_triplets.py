@@ -177,7 +177,7 @@ def test_leave_one_out_triplets_render_only_training_views_from_runs_without_the
     assert not any(set(e["view_indices"]) & {0, 8} for e in entries)  # no test view is ever a target
     # The run of the view left out trained on exactly the others (its split record says so).
     split = json.loads(next((tmp_path / "loo" / "runs").rglob(f"*loo{train[0]}*/sparse_split.json")).read_text())
-    assert split["train"] == [i for i in train if i != train[0]]
+    assert split["train"] == [i for i in train if i != train[0]] and split["val"] == [train[0]]
     assert len(TripletDataset(manifest["_root"], "train")) == 3
 
 

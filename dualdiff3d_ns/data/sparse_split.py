@@ -62,6 +62,9 @@ class SparseSplitConfig:
     """Explicit training views (image indices, file order; none may be a test view) instead of `num_train_views`
     spaced ones, e.g. a leave-one-out run on all training views but one (`dualdiff3d-make-triplets
     --leave-one-out`). None = the protocol's uniformly spaced views."""
+    val_views: Optional[List[int]] = None
+    """Explicit validation views (non-test, non-train image indices) instead of `num_val_views` spaced ones from
+    the `validation` pool; e.g. the one view a leave-one-out run renders, so that it loads no other image."""
 
 
 def _spaced(pool: Sequence[int], n: int) -> List[int]:
@@ -101,6 +104,13 @@ def sparse_split_indices(num_images: int, config: SparseSplitConfig) -> Dict[str
     else:
         train = _spaced(pool, config.num_train_views)
     held_out = [i for i in pool if i not in set(train)]
+    if config.val_views is not None:
+        val = sorted({int(i) for i in config.val_views})
+        bad = [i for i in val if i not in set(held_out)]
+        if not val or bad:
+            raise DataError(f"split.val_views={list(config.val_views)}: need at least one view, each a non-test, "
+                            f"non-train image index; bad: {bad}")
+        return {"train": sorted(train), "val": val, "test": test}
     val_pool = held_out if (config.validation == "held-out" and held_out) else train
     val = _spaced(val_pool, min(config.num_val_views, len(val_pool)))
     return {"train": sorted(train), "val": sorted(val), "test": test}

@@ -96,9 +96,11 @@ def scene_kind(scene: Path) -> str:
 
 
 def _dataparser(scene: Path, num_views: int, config: TripletsConfig, num_images: int,
-                train_views: Optional[List[int]] = None):
-    # Every non-test, non-train view becomes a "val" view, so test + val = all held-out views of the run.
-    split = SparseSplitConfig(num_train_views=num_views, num_val_views=max(1, num_images), train_views=train_views)
+                train_views: Optional[List[int]] = None, val_views: Optional[List[int]] = None):
+    # Every non-test, non-train view becomes a "val" view, so test + val = all held-out views of the run (a
+    # leave-one-out run: its one left-out view only).
+    split = SparseSplitConfig(num_train_views=num_views, num_val_views=max(1, num_images), train_views=train_views,
+                              val_views=val_views)
     if scene_kind(scene) == "llff":
         return LLFFDataParserConfig(data=scene, downscale_factor=config.downscale_factor, split=split)
     return BlenderSparseDataParserConfig(data=scene, split=split)
@@ -122,10 +124,12 @@ def usable_view_counts(num_images: int, view_counts: List[int], test_every: int 
 
 
 def _train_run(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path,
-               train_views: Optional[List[int]] = None, timestamp: Optional[str] = None):
+               train_views: Optional[List[int]] = None, timestamp: Optional[str] = None,
+               val_views: Optional[List[int]] = None):
     """Train plain 3DGS on N views (or exactly `train_views`) in-process; returns the trained pipeline."""
     trainer_config = build_trainer_config("dualdiff3d-plain")
-    trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images, train_views)
+    trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images, train_views,
+                                                                 val_views)
     trainer_config.pipeline.datamanager.data = scene
     trainer_config.output_dir = run_dir
     trainer_config.experiment_name = scene.name
@@ -281,8 +285,9 @@ def _leave_one_out_runs(scene: Path, n: int, config: TripletsConfig, num_images:
             print(f"dualdiff3d-make-triplets: {scene.name}, {n} views without {view}: reusing {name}", flush=True)
         else:
             pipeline = _train_run(scene, len(rest), config, num_images, out_dir / "runs", train_views=rest,
-                                  timestamp=f"{n}views-loo{view}")
-            arrays, _ = render_triplets(pipeline, _dataparser(scene, len(rest), config, num_images, rest), [view])
+                                  timestamp=f"{n}views-loo{view}", val_views=[view])
+            arrays, _ = render_triplets(pipeline, _dataparser(scene, len(rest), config, num_images, rest, [view]),
+                                        [view])
             arrays["iterations"] = np.asarray(config.iterations, dtype=np.int64)
             del pipeline
         # Only training views of the N-view split are rendered and read: all are the scene's own training data.
