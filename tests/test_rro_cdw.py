@@ -12,17 +12,15 @@ import torch
 from dualdiff3d_ns.rro.cdw import (
     CDWConfig,
     ConfidenceWeighting,
-    backproject,
     c_diff,
     c_proj,
     c_var,
     combine,
     filter_view,
-    project,
     refine_variance,
     reprojection_error,
 )
-from dualdiff3d_ns.rro.psf import so3_exp
+from dualdiff3d_ns.geometry import backproject, project, so3_exp
 
 PLANE_Z = -5.0  # the scene: a textured plane z = -5 (world), seen by cameras near the origin looking along -z
 

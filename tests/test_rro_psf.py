@@ -9,19 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from dualdiff3d_ns.rro.psf import (
-    PSFConfig,
-    PSFSampler,
-    RandomPoseSampler,
+from dualdiff3d_ns.geometry import (
     closest_training_views,
-    make_sampler,
-    neighbour_pairs,
+    interpolate_poses,
     pose_distance,
     scene_scale,
     slerp_rotation,
     so3_exp,
     so3_log,
 )
+from dualdiff3d_ns.rro.psf import PSFConfig, PSFSampler, RandomPoseSampler, make_sampler, neighbour_pairs
 from tests.conftest import shared_path
 
 
@@ -71,6 +68,13 @@ def test_so3_log_exp_round_trip_and_slerp_end_points():
     assert torch.allclose(slerp_rotation(ra, rb, torch.ones(8, dtype=torch.float64)), rb, atol=1e-6)
     half = slerp_rotation(ra, rb, torch.full((8,), 0.5, dtype=torch.float64))
     assert torch.allclose(_angle_between(ra, half), _angle_between(half, rb), atol=1e-6)
+    # Whole poses: t = 0 / 1 are the end poses, t = 0.5 the midpoint position with the slerped rotation.
+    pa = torch.cat([ra, torch.randn(8, 3, 1, generator=gen, dtype=torch.float64)], dim=-1)
+    pb = torch.cat([rb, torch.randn(8, 3, 1, generator=gen, dtype=torch.float64)], dim=-1)
+    assert torch.allclose(interpolate_poses(pa, pb, torch.zeros(8, dtype=torch.float64)), pa, atol=1e-9)
+    assert torch.allclose(interpolate_poses(pa, pb, torch.ones(8, dtype=torch.float64)), pb, atol=1e-6)
+    mid = interpolate_poses(pa, pb, torch.full((8,), 0.5, dtype=torch.float64))
+    assert torch.allclose(mid[:, :, 3], (pa[:, :, 3] + pb[:, :, 3]) / 2) and torch.allclose(mid[:, :, :3], half)
 
 
 def test_candidates_stay_within_configured_extrapolation_and_perturbation():

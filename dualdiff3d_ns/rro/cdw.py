@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from dualdiff3d_ns.geometry import backproject, project
+
 
 @dataclass
 class CDWConfig:
@@ -94,35 +96,6 @@ def c_var(samples: Tensor, alpha: float) -> Tensor:
 def c_diff(refined: Tensor, low: Tensor, beta: float) -> Tensor:
     """Pixel-discrepancy confidence C_diff = exp(-β·‖I_refine − I_low‖₁) of [..., 3, H, W] images -> [..., H, W]."""
     return torch.exp(-beta * (refined - low).abs().sum(dim=-3))
-
-
-def pixel_centres(height: int, width: int, device=None, dtype=torch.float32) -> Tuple[Tensor, Tensor]:
-    """Image coordinates (x, y) [H, W] of pixel centres: (j + 0.5, i + 0.5)."""
-    ys = torch.arange(height, device=device, dtype=dtype) + 0.5
-    xs = torch.arange(width, device=device, dtype=dtype) + 0.5
-    y, x = torch.meshgrid(ys, xs, indexing="ij")
-    return x, y
-
-
-def backproject(depth: Tensor, K: Tensor, camera_to_world: Tensor) -> Tensor:
-    """World points [H, W, 3] of every pixel centre at z-depth `depth` [H, W] (OpenGL camera: looks along -z)."""
-    h, w = depth.shape
-    x, y = pixel_centres(h, w, device=depth.device, dtype=depth.dtype)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    cam = torch.stack([(x - cx) / fx * depth, -(y - cy) / fy * depth, -depth], dim=-1)
-    rot, trans = camera_to_world[:3, :3].to(depth.dtype), camera_to_world[:3, 3].to(depth.dtype)
-    return cam @ rot.T + trans
-
-
-def project(points: Tensor, K: Tensor, camera_to_world: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-    """Image coordinates (x, y) and z-depth of world points [..., 3] in an OpenGL camera (z > 0 is in front)."""
-    rot, trans = camera_to_world[:3, :3].to(points.dtype), camera_to_world[:3, 3].to(points.dtype)
-    cam = (points - trans) @ rot  # world -> camera: Rᵀ(p - t), written for row vectors
-    z = -cam[..., 2]
-    safe_z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
-    x = K[0, 0] * cam[..., 0] / safe_z + K[0, 2]
-    y = -K[1, 1] * cam[..., 1] / safe_z + K[1, 2]
-    return x, y, z
 
 
 def _sample(image: Tensor, x: Tensor, y: Tensor, mode: str) -> Tensor:

@@ -25,8 +25,9 @@ from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatama
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.geometry import make_cameras
 from dualdiff3d_ns.rro.config import RROConfig
-from dualdiff3d_ns.rro.loop import RROLoop, ViewSet, make_cameras
+from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 
 

@@ -23,14 +23,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.geometry import intrinsics_matrix, make_cameras, pose_distance, scene_scale
 from dualdiff3d_ns.rro.cdw import ConfidenceWeighting, CDWResult
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.pool import PseudoViewPool
-from dualdiff3d_ns.rro.psf import PSFCandidates, make_sampler, pose_distance, scene_scale
+from dualdiff3d_ns.rro.psf import PSFCandidates, make_sampler
 from dualdiff3d_ns.rro.rollback import RollbackCache, rebind_optimizers
 from dualdiff3d_ns.rro.schedule import RROSchedule, ValidationMonitor
 
@@ -83,25 +84,6 @@ def to_float_rgb(image: Tensor, background: Optional[Tensor] = None) -> Tensor:
 def psnr(prediction: Tensor, target: Tensor) -> float:
     mse = float(torch.mean((prediction.float() - target.float()) ** 2))
     return float("inf") if mse == 0 else -10.0 * math.log10(mse)
-
-
-def intrinsics_matrix(cameras: Cameras) -> Tensor:
-    """Pinhole K [N, 3, 3] of nerfstudio cameras."""
-    return cameras.get_intrinsics_matrices()
-
-
-def make_cameras(camera_to_worlds: Tensor, intrinsics: Tensor, sizes: Tensor) -> Cameras:
-    """nerfstudio perspective cameras from c2w [N, 3, 4], intrinsics [N, 4] (fx, fy, cx, cy), sizes [N, 2] (W, H)."""
-    return Cameras(
-        camera_to_worlds=camera_to_worlds.float(),
-        fx=intrinsics[:, 0:1].float(),
-        fy=intrinsics[:, 1:2].float(),
-        cx=intrinsics[:, 2:3].float(),
-        cy=intrinsics[:, 3:4].float(),
-        width=sizes[:, 0:1].long(),
-        height=sizes[:, 1:2].long(),
-        camera_type=CameraType.PERSPECTIVE,
-    )
 
 
 def _gray(x: Tensor) -> Tensor:

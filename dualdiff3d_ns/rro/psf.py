@@ -8,7 +8,8 @@ the confidence test of `dualdiff3d_ns.rro.cdw`.
 
 `RandomPoseSampler` is the ablation "w/o PSF": random poses near random training cameras, no progression.
 
-Cameras are nerfstudio/OpenGL ``camera_to_world`` matrices [N, 3, 4] (x right, y up, the camera looks along -z).
+Cameras are nerfstudio/OpenGL ``camera_to_world`` matrices [N, 3, 4] (x right, y up, the camera looks along -z); the
+pose geometry (slerp, pose distance, closest views) is `dualdiff3d_ns.geometry`.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from typing import List, Tuple
 
 import torch
 from torch import Tensor
+
+from dualdiff3d_ns.geometry import closest_training_views, interpolate_poses, pose_distance, scene_scale, so3_exp
 
 
 @dataclass
@@ -82,85 +85,7 @@ class PSFCandidates:
         return int(self.camera_to_worlds.shape[0])
 
 
-# --------------------------------------------------------------------------- rotations (float64 for accuracy)
-def so3_exp(omega: Tensor) -> Tensor:
-    """Rodrigues: axis-angle vectors [..., 3] -> rotation matrices [..., 3, 3]."""
-    theta = omega.norm(dim=-1, keepdim=True)[..., None]  # [..., 1, 1]
-    k = _skew(omega)
-    small = theta < 1e-8
-    safe = torch.where(small, torch.ones_like(theta), theta)
-    a = torch.where(small, 1.0 - theta**2 / 6.0, torch.sin(safe) / safe)
-    b = torch.where(small, 0.5 - theta**2 / 24.0, (1.0 - torch.cos(safe)) / safe**2)
-    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand(k.shape)
-    return eye + a * k + b * (k @ k)
-
-
-def so3_log(rot: Tensor) -> Tensor:
-    """Rotation matrices [..., 3, 3] -> axis-angle vectors [..., 3] (angle in [0, π])."""
-    cos = ((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
-    theta = torch.arccos(cos)
-    vee = torch.stack(
-        [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], dim=-1
-    )
-    sin = torch.sin(theta)
-    # Generic case: ω = θ / (2 sin θ) · vee(R - Rᵀ); near 0 the factor tends to 1/2.
-    factor = torch.where(theta < 1e-6, 0.5 + theta**2 / 12.0, theta / (2.0 * sin.clamp_min(1e-12)))
-    omega = factor[..., None] * vee
-    # Near π, R - Rᵀ vanishes: take the axis from the symmetric part, R + I = 2·k·kᵀ (up to sign).
-    near_pi = theta > math.pi - 1e-3
-    if bool(near_pi.any()):
-        sym = (rot + torch.eye(3, dtype=rot.dtype, device=rot.device)) / 2.0
-        col = sym.norm(dim=-2).argmax(dim=-1)  # the column with the largest norm is a stable multiple of k
-        axis = torch.gather(sym, -1, col[..., None, None].expand(*sym.shape[:-1], 1)).squeeze(-1)
-        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        sign = torch.where((axis * vee).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(rot.dtype)
-        omega = torch.where(near_pi[..., None], sign * axis * theta[..., None], omega)
-    return omega
-
-
-def _skew(v: Tensor) -> Tensor:
-    zero = torch.zeros_like(v[..., 0])
-    x, y, z = v.unbind(-1)
-    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*v.shape[:-1], 3, 3)
-
-
-def slerp_rotation(rot_a: Tensor, rot_b: Tensor, t: Tensor) -> Tensor:
-    """Geodesic interpolation R_a·exp(t·log(R_aᵀR_b)); t outside [0, 1] extrapolates along the same geodesic."""
-    rel = so3_log(rot_a.transpose(-1, -2) @ rot_b)
-    return rot_a @ so3_exp(t[..., None] * rel)
-
-
-# --------------------------------------------------------------------------- pose geometry
-def viewing_directions(camera_to_worlds: Tensor) -> Tensor:
-    """Unit viewing directions [N, 3]: OpenGL cameras look along their -z axis."""
-    return -camera_to_worlds[..., :3, 2]
-
-
-def scene_scale(camera_to_worlds: Tensor) -> float:
-    """Radius of the camera centres about their mean (gsplat's scene_scale without its 1.1 margin); 1 if they coincide."""
-    centres = camera_to_worlds[:, :3, 3].double()
-    radius = float((centres - centres.mean(dim=0)).norm(dim=-1).max()) if len(centres) else 0.0
-    return radius if radius > 1e-8 else 1.0
-
-
-def pose_distance(c2w_a: Tensor, c2w_b: Tensor, scale: float, angle_weight: float) -> Tensor:
-    """Pairwise pose distance [A, B]: |Δposition| / scale + angle_weight · angle between viewing directions (rad)."""
-    ta, tb = c2w_a[:, :3, 3].double(), c2w_b[:, :3, 3].double()
-    da, db = viewing_directions(c2w_a).double(), viewing_directions(c2w_b).double()
-    da = da / da.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    db = db / db.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    angle = torch.arccos((da @ db.T).clamp(-1.0, 1.0))
-    return torch.cdist(ta, tb) / scale + angle_weight * angle
-
-
-def closest_training_views(
-    camera_to_worlds: Tensor, train_camera_to_worlds: Tensor, angle_weight: float = 1.0
-) -> Tensor:
-    """Index [N] of the training camera closest to each camera (position distance + viewing-direction angle)."""
-    scale = scene_scale(train_camera_to_worlds)
-    return pose_distance(camera_to_worlds, train_camera_to_worlds, scale, angle_weight).argmin(dim=1)
-
-
+# --------------------------------------------------------------------------- neighbour pairs and perturbations
 def neighbour_pairs(train_camera_to_worlds: Tensor, neighbors: int, angle_weight: float) -> List[Tuple[int, int]]:
     """Unordered pairs (i < j): each training camera with its `neighbors` closest other training cameras."""
     n = train_camera_to_worlds.shape[0]
@@ -239,11 +164,13 @@ class PSFSampler:
         else:  # a single training camera: nothing to interpolate towards, only perturbations
             anchor = partner = torch.zeros(num, dtype=torch.long)
             t = torch.zeros(num, dtype=torch.float64)
-        ca, cb = train64[anchor], train64[partner]
-        pos = ca[:, :3, 3] + t[:, None] * (cb[:, :3, 3] - ca[:, :3, 3])
-        rot = slerp_rotation(ca[:, :3, :3], cb[:, :3, :3], t)
+        start = interpolate_poses(train64[anchor], train64[partner], t)
         rot, pos = _perturb(
-            rot, pos, cfg.translation_jitter * rho * scale, math.radians(cfg.rotation_jitter_deg) * rho, generator
+            start[:, :3, :3],
+            start[:, :3, 3],
+            cfg.translation_jitter * rho * scale,
+            math.radians(cfg.rotation_jitter_deg) * rho,
+            generator,
         )
         c2w = torch.cat([rot, pos[:, :, None]], dim=-1)
         reference = closest_training_views(c2w, train64, cfg.angle_weight)

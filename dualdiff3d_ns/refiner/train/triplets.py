@@ -3,7 +3,7 @@
 For each scene and each view count N (3, 6, 9, 24; fewer when the scene has fewer images), plain sparse-view 3DGS
 (`dualdiff3d-plain`, our nerfstudio method, in-process) is trained on N views; every view outside that run's
 training split is rendered, and stored with its ground truth and its closest training view (position distance +
-viewing-direction angle, `dualdiff3d_ns.rro.psf.closest_training_views`) as a triplet.
+viewing-direction angle, `dualdiff3d_ns.geometry.closest_training_views`) as a triplet.
 
 On disk: one ``<scene>-<N>views.npz`` per run (uint8 images [M, H, W, 3]: ``rendered``, ``target``, ``reference``;
 float32 ``camera_to_worlds`` [M, 3, 4], ``intrinsics`` [M, 4] (fx, fy, cx, cy), ``reference_camera_to_worlds``;
@@ -169,7 +169,7 @@ def render_triplets(pipeline, dataparser_config, only_views: Optional[List[int]]
     from nerfstudio.data.datasets.base_dataset import InputDataset
 
     from dualdiff3d_ns.data.sparse_split import val_is_held_out
-    from dualdiff3d_ns.rro.psf import closest_training_views
+    from dualdiff3d_ns.geometry import closest_training_views
 
     parser = dataparser_config.setup()
     train_out = parser.get_dataparser_outputs("train")
