@@ -22,6 +22,7 @@ from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 from dualdiff3d_ns.rro.psf import PSFConfig
+from dualdiff3d_ns.rro.refiner_protocol import Refiner
 
 W, H = 24, 16
 
@@ -146,6 +147,41 @@ def test_three_non_improving_validations_roll_back_exactly_and_discard_the_round
     assert loop.rounds_done == [0, 1] and len(loop.pool) == 2 and loop.pseudo_active
 
 
+class _EchoRefiner:
+    """A fake refiner through the protocol: returns the render K times, records what the loop passed."""
+
+    def __init__(self):
+        self.calls = []
+
+    def refine(self, rendered, refs, num_samples, generator=None):
+        self.calls.append((tuple(rendered.shape), tuple(refs.shape), num_samples, generator))
+        return rendered[:, None].repeat(1, num_samples, 1, 1, 1)
+
+
+def test_a_fake_refiner_drives_a_round_through_the_protocol():
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    fake = _EchoRefiner()
+    assert isinstance(fake, Refiner)
+    loop = _loop(model, cdw=True, refiner_factory=lambda device: fake)
+    loop.before_iteration(0, model, optimizers)
+    # Both candidates have the training views' size: one batch of refine_batch_size (4) >= 2 views, K = 2.
+    assert [c[:3] for c in fake.calls] == [((2, 3, H, W), (2, 3, H, W), 2)]
+    assert isinstance(fake.calls[0][3], torch.Generator)
+    # An unchanged, self-consistent refinement: C_var = C_diff = 1 everywhere, only C_proj can lower M.
+    for d in loop.decisions:
+        assert d["mean_c_var"] == 1.0 and d["mean_c_diff"] == 1.0 and 0.0 <= d["mean_c_proj"] <= 1.0
+        assert abs(d["mean_confidence"] - (0.5 + 0.5 * d["mean_c_proj"])) < 1e-5
+
+
+def test_a_factory_that_returns_no_refiner_is_refused_naming_the_protocol():
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=False, refiner_factory=lambda device: object())
+    with pytest.raises(TypeError, match="refine"):
+        loop.before_iteration(0, model, optimizers)
+
+
 class _NonFiniteRefiner:
     """Fault injection: the refiner returns NaN."""
 
@@ -164,6 +200,7 @@ class _OutOfMemoryRefiner:
 def test_a_faulty_refiner_skips_the_round_and_leaves_scene_and_pool_intact(refiner):
     model = _model()
     optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    assert isinstance(refiner(), Refiner)
     loop = _loop(model, cdw=False, refiner_factory=lambda device: refiner())
     loop.pool.add(torch.eye(4)[:3], torch.tensor([20.0, 20.0, W / 2, H / 2]), torch.rand(H, W, 3), torch.ones(H, W), -1)
     pool_before = loop.pool.state_dict()

@@ -32,6 +32,7 @@ from dualdiff3d_ns.rro.cdw import ConfidenceWeighting, CDWResult
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 from dualdiff3d_ns.rro.psf import PSFCandidates, make_sampler
+from dualdiff3d_ns.rro.refiner_protocol import Refiner
 from dualdiff3d_ns.rro.rollback import RollbackCache, rebind_optimizers
 from dualdiff3d_ns.rro.schedule import RROSchedule, ValidationMonitor
 
@@ -101,7 +102,7 @@ class RROLoop:
         train_views: ViewSet,
         validation_views: ViewSet,
         validation_mode: str,
-        refiner_factory: Optional[Callable[[torch.device], Any]] = None,
+        refiner_factory: Optional[Callable[[torch.device], Refiner]] = None,
     ):
         self.config = config
         self.pool = pool
@@ -113,7 +114,7 @@ class RROLoop:
         self.cache = RollbackCache(storage_device="cpu" if config.rollback_storage == "cpu" else None)
         self.monitor = ValidationMonitor(config.rollback_patience, config.rollback_min_delta)
         self._refiner_factory = refiner_factory
-        self._refiner = None
+        self._refiner: Optional[Refiner] = None  # built by the factory at the first round (GPU memory until then)
         self.schedule: Optional[RROSchedule] = None
         self.log_path: Optional[Path] = None
         self._bound_step: Optional[int] = None
@@ -151,11 +152,18 @@ class RROLoop:
         )
 
     @property
-    def refiner(self):
+    def refiner(self) -> Refiner:
         if self._refiner is None:
             if self._refiner_factory is None:
                 raise RuntimeError("RROLoop has no refiner factory")
-            self._refiner = self._refiner_factory(self._device)
+            refiner = self._refiner_factory(self._device)
+            if not isinstance(refiner, Refiner):
+                raise TypeError(
+                    f"the RRO refiner factory returned a {type(refiner).__name__}, which has no "
+                    "refine(rendered [B,3,H,W], refs [B,3,H,W], num_samples, generator) -> [B,K,3,H,W] "
+                    "(dualdiff3d_ns.rro.refiner_protocol.Refiner)"
+                )
+            self._refiner = refiner
         return self._refiner
 
     # ------------------------------------------------------------------ the training callback
