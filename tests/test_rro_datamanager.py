@@ -11,8 +11,10 @@ import torch
 
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.data.sparse_split import SparseSplitConfig
-from dualdiff3d_ns.rro.config import RROConfig
+from dualdiff3d_ns.rro.config import RefinerOptions, RROConfig
 from dualdiff3d_ns.rro.datamanager import RRODatamanager, RRODatamanagerConfig, RROConfigError
+from dualdiff3d_ns.rro.refiner_factory import make_refiner
+from dualdiff3d_ns.rro.refiner_protocol import Refiner
 from tests.conftest import shared_path
 
 
@@ -103,3 +105,34 @@ def test_the_pool_and_loop_state_ride_in_the_state_dict_and_load_weights_only(tm
 def test_missing_refiner_weights_fail_at_setup_naming_the_field(tmp_path):
     with pytest.raises(RROConfigError, match="rro.refiner_weights"):
         _datamanager(refiner_weights=tmp_path / "no-such-weights")
+
+
+def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path):
+    import tyro
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    from dualdiff3d_ns.method_configs import build_trainer_config
+    from dualdiff3d_ns.refiner import save_refiner
+    from dualdiff3d_ns.refiner.testing import tiny_refiner
+
+    weights = save_refiner(tiny_refiner(), tmp_path / "tiny")  # saved with noise_strength 0.1, timestep 199
+    rro = "--pipeline.datamanager.rro"
+    parsed = tyro.cli(TrainerConfig, default=build_trainer_config("dualdiff3d"), args=[
+        f"{rro}.refiner-weights", str(weights), f"{rro}.refiner.noise-strength", "0.5",
+        f"{rro}.refiner.timestep", "150", f"{rro}.refiner.process-size", "24", "32",
+    ])
+    options = parsed.pipeline.datamanager.rro.refiner
+    assert options.load_arguments() == {"noise_strength": 0.5, "timestep": 150, "process_size": [24, 32]}
+    refiner = make_refiner(parsed.pipeline.datamanager.rro, "cpu")
+    assert isinstance(refiner, Refiner) and not refiner.training
+    assert (refiner.config.noise_strength, refiner.config.timestep, refiner.config.process_size) == (0.5, 150, [24, 32])
+    assert refiner.config.lora_rank == 4 and refiner.config.mode == "dualdiff"  # the rest is the checkpoint's
+    # The datamanager builds its refiner the same way; unset options keep the checkpoint's values.
+    dm = _datamanager(refiner_weights=weights, refiner=RefinerOptions(noise_strength=0.0))
+    loaded = dm._load_refiner(torch.device("cpu"))
+    assert loaded.config.noise_strength == 0.0 and loaded.config.timestep == 199
+
+
+def test_a_refiner_option_no_refiner_accepts_fails_at_setup_naming_the_field():
+    with pytest.raises(RROConfigError, match="rro.refiner.noise_strength"):
+        _datamanager(refiner=RefinerOptions(noise_strength=2.0))

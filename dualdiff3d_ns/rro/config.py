@@ -7,14 +7,69 @@ leaves open (α, β, γ, thresholds, η, the real-view ratio, candidate counts) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Any, Dict, Literal, Optional, Tuple
 
 from dualdiff3d_ns.rro.cdw import CDWConfig
 from dualdiff3d_ns.rro.psf import PSFConfig
 
 ValidationViews = Literal["auto", "held-out", "train", "leave-one-out"]
+
+
+class RROConfigError(ValueError):
+    """An RRO setting cannot work with this scene or refiner (the message names the rro.* field)."""
+
+
+@dataclass
+class RefinerOptions:
+    """Refiner settings for the RRO loop, passed by name to `dualdiff3d_ns.refiner.load_refiner`; None keeps the
+    checkpoint's value (see DualDiffConfig in dualdiff3d_ns/refiner/config.py for each field's meaning).
+
+    Only settings that may differ from what the weights were trained or saved with are here: layout fields (size,
+    UNet / VAE configs, LoRA rank, prompt) must match the weights. K is rro.num_refine_samples, the mode
+    rro.refiner_mode and the weights rro.refiner_weights.
+    """
+
+    timestep: Optional[int] = None
+    """Fixed denoising timestep t of the single step (Difix and our checkpoints: 199)."""
+    noise_strength: Optional[float] = None
+    """Forward-process noise added at t, in [0, 1] (0 = Difix: the clean latent is x_t); it makes the K samples
+    differ beyond the VAE posterior sample, i.e. it drives C_var."""
+    gamma: Optional[float] = None
+    """Scale of the encoder activations fed to the VAE skip convs (Difix: 1)."""
+    ignore_skip: Optional[bool] = None
+    """Decode without the encoder->decoder skips (Difix ignore_skip)."""
+    process_size: Optional[Tuple[int, int]] = None
+    """(H, W) views are resized to for refining and back afterwards (Difix's script: 576 1024)."""
+    pad_multiple: Optional[int] = None
+    """Inputs are reflect-padded to a multiple of this (at least the VAE's down-sampling factor) and cropped back."""
+    dtype: Optional[Literal["auto", "float32", "bfloat16", "float16"]] = None
+    """Weight dtype: auto = bfloat16 on CUDA, float32 on CPU."""
+    autocast: Optional[bool] = None
+    """Run under bf16 autocast on CUDA (never on CPU)."""
+    merge_lora: Optional[bool] = None
+    """Fold the decoder LoRA into its base weights after loading (faster inference)."""
+    sdpa_backends: Optional[Tuple[str, ...]] = None
+    """SDPA kernels allowed in the UNets, by torch.nn.attention.SDPBackend name (FLASH_ATTENTION, EFFICIENT_ATTENTION,
+    CUDNN_ATTENTION, MATH)."""
+    channels_last: Optional[bool] = None
+    """Keep the UNet / VAE convolutions in channels_last memory format."""
+    cuda_graph: Optional[bool] = None
+    """Replay the structure UNet from captured CUDA graphs, one per input shape (CUDA only)."""
+    base_model: Optional[Path] = None
+    """Difix training .pkl weights only: the sd-turbo (or Difix) folder holding the VAE base weights and text encoder."""
+    local_files_only: Optional[bool] = None
+    """Hub-id weights: True uses the local hub cache only, False may download (None: as HF_HUB_OFFLINE says)."""
+
+    def load_arguments(self) -> Dict[str, Any]:
+        """The keyword arguments for load_refiner: every field that is set (sequences as lists)."""
+        arguments = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is not None:
+                arguments[f.name] = list(value) if isinstance(value, tuple) else value
+        return arguments
 
 
 @dataclass
@@ -38,6 +93,9 @@ class RROConfig:
     copied into scene checkpoints."""
     refiner_mode: Literal["dualdiff", "difix"] = "dualdiff"
     """Refiner: the two-branch DualDiff, or Difix-mode (the ablation with Difix's single-branch reference use)."""
+    refiner: RefinerOptions = field(default_factory=RefinerOptions)
+    """Refiner settings over the checkpoint's (noise_strength, timestep, dtype, cuda_graph, ...); None = the
+    checkpoint's value."""
     psf: PSFConfig = field(default_factory=PSFConfig)
     """Progressive Sampling and Filtering: where candidate novel cameras come from."""
     cdw: CDWConfig = field(default_factory=CDWConfig)

@@ -26,13 +26,11 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttrib
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.geometry import make_cameras
-from dualdiff3d_ns.rro.config import RROConfig
+from dualdiff3d_ns.rro.config import RROConfig, RROConfigError
 from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
 from dualdiff3d_ns.rro.pool import PseudoViewPool
-
-
-class RROConfigError(ValueError):
-    """An RRO setting cannot work with this scene (the message names the rro.* field)."""
+from dualdiff3d_ns.rro.refiner_factory import check_refiner_options, make_refiner
+from dualdiff3d_ns.rro.refiner_protocol import Refiner
 
 
 @dataclass
@@ -76,6 +74,7 @@ class RRODatamanager(FullImageDatamanager):
             weights = rro.refiner_weights
             if weights is not None and not Path(weights).expanduser().exists() and not _looks_like_hub_id(str(weights)):
                 raise RROConfigError(f"rro.refiner_weights: {weights} does not exist")
+            check_refiner_options(rro.refiner)
             mode, validation = self._validation_views()
             self.rro_loop = RROLoop(rro, self.pool, self._loop_train_views(), validation, mode, self._load_refiner)
 
@@ -138,13 +137,12 @@ class RRODatamanager(FullImageDatamanager):
         loo = self._leave_one_out()
         return "leave-one-out", self._view_set(self.train_dataset.cameras, cache, [loo], "train (withheld)")
 
-    def _load_refiner(self, device: torch.device):
-        from dualdiff3d_ns.refiner import load_refiner
-
+    def _load_refiner(self, device: torch.device) -> Refiner:
         rro = self.config.rro
-        CONSOLE.log(f"[RRO] loading the refiner ({rro.refiner_mode}, {rro.refiner_weights or 'default weights'})")
-        refiner = load_refiner(rro.refiner_weights, device=device, mode=rro.refiner_mode)
-        return refiner.eval() if hasattr(refiner, "eval") else refiner
+        options = rro.refiner.load_arguments()
+        CONSOLE.log(f"[RRO] loading the refiner ({rro.refiner_mode}, {rro.refiner_weights or 'default weights'}"
+                    + (f", {options}" if options else "") + ")")
+        return make_refiner(rro, device)
 
     # ------------------------------------------------------------------ training
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:

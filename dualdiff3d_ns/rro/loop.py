@@ -451,6 +451,8 @@ class RROLoop:
             "pool_size": len(self.pool),
             "refiner_mode": self.config.refiner_mode,
             "refiner_weights": str(self.config.refiner_weights) if self.config.refiner_weights else None,
+            "refiner_options": {k: str(v) if isinstance(v, Path) else v
+                                for k, v in self.config.refiner.load_arguments().items()},
             "psf": self.config.psf.enabled,
             "cdw": self.config.cdw.enabled,
             "history": self.history,
