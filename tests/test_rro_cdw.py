@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from dualdiff3d_ns.rro.cdw import (
+    CONFIDENCE_TERMS,
     CDWConfig,
     ConfidenceWeighting,
     c_diff,
@@ -81,7 +82,8 @@ def test_c_diff_and_combine_match_hand_computation():
     low[:, 0, 1] = torch.tensor([0.4, 0.7, 0.5], dtype=torch.float64)  # L1 over RGB = 0.1 + 0.2 + 0 = 0.3
     cd = c_diff(refined, low, beta=2.0)
     assert torch.allclose(cd, torch.tensor([[1.0, math.exp(-0.6)]], dtype=torch.float64))
-    m = combine(torch.tensor([0.5]), torch.tensor([0.2]), torch.tensor([0.9]))  # paper λ = 0.2 / 0.3 / 0.5
+    terms = {"c_var": torch.tensor([0.5]), "c_diff": torch.tensor([0.2]), "c_proj": torch.tensor([0.9])}
+    m = combine(terms, CDWConfig().weights)  # paper λ = 0.2 / 0.3 / 0.5
     assert torch.allclose(m, torch.tensor([0.2 * 0.5 + 0.3 * 0.2 + 0.5 * 0.9]))
     cp = c_proj(torch.tensor([0.3, 0.0]), torch.tensor([2, 0]), gamma=3.0, unprojected_confidence=0.25)
     assert torch.allclose(cp, torch.tensor([math.exp(-0.9), 0.25]))
@@ -188,6 +190,42 @@ def test_confidence_weighting_end_to_end_and_cdw_off():
     assert off.decision.accepted
 
 
-def test_lambdas_must_sum_to_one():
+def test_weights_are_the_papers_and_must_be_registered_non_negative_and_sum_to_one():
+    assert CDWConfig().weights == {"c_var": 0.2, "c_diff": 0.3, "c_proj": 0.5}
+    with pytest.raises(ValueError, match="rro.cdw.weights must be >= 0 and sum to 1"):
+        CDWConfig(weights={"c_var": 0.5, "c_diff": 0.5, "c_proj": 0.5})
+    with pytest.raises(ValueError, match="rro.cdw.weights must be >= 0 and sum to 1"):
+        CDWConfig(weights={"c_var": -0.5, "c_diff": 1.0, "c_proj": 0.5})
+    with pytest.raises(ValueError, match=r"rro.cdw.weights: unknown confidence term\(s\) \['c_typo'\]"):
+        CDWConfig(weights={"c_typo": 1.0})
+    preset = CDWConfig()
+    preset.weights["c_var"] = 0.9  # a preset sets fields after construction: the weighting checks again
     with pytest.raises(ValueError, match="sum to 1"):
-        CDWConfig(lambda_var=0.5, lambda_diff=0.5, lambda_proj=0.5)
+        ConfidenceWeighting(preset)
+
+
+def test_a_registered_term_with_a_weight_enters_m_and_the_decision(monkeypatch):
+    """Adding a term = one function + one weight: M, CDWResult.terms and the logged decision pick it up by name."""
+
+    def brightness_confidence(x):  # trust bright pixels of the refined view (a made-up term)
+        return x.refined.mean(dim=0).clamp(0, 1)
+
+    monkeypatch.setitem(CONFIDENCE_TERMS, "c_bright", brightness_confidence)
+    ref_img, ref_depth = _reference()
+    c2w = _pose([0.02, 0.0, 0.0], [0.2, 0.0, 0.3])
+    novel, depth = _render_plane(NOVEL_K, c2w, NOVEL_W, NOVEL_H)
+    samples = novel[None].repeat(3, 1, 1, 1)
+    weights = {"c_var": 0.2, "c_diff": 0.3, "c_proj": 0.3, "c_bright": 0.2}
+    args = (samples, novel, depth, NOVEL_K, c2w, ref_img, REF_K[None], REF_C2W[None], ref_depth)
+    result = ConfidenceWeighting(CDWConfig(weights=weights))(*args)
+    paper = ConfidenceWeighting(CDWConfig())(*args)
+    assert list(result.terms) == ["c_var", "c_diff", "c_proj", "c_bright"]
+    assert torch.allclose(result.terms["c_bright"], novel.mean(dim=0))
+    expected = sum(w * result.terms[name] for name, w in weights.items())
+    assert torch.allclose(result.m, expected) and not torch.allclose(result.m, paper.m)
+    record = result.decision.to_dict()
+    assert record["mean_c_bright"] == pytest.approx(float(novel.mean()))
+    assert {"mean_c_var", "mean_c_diff", "mean_c_proj"} <= record.keys() and "term_means" not in record
+    # Weight 0 keeps a term computed and logged but out of M.
+    zero = ConfidenceWeighting(CDWConfig(weights={**CDWConfig().weights, "c_bright": 0.0}))(*args)
+    assert "mean_c_bright" in zero.decision.to_dict() and torch.equal(zero.m, paper.m)

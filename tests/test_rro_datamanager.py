@@ -120,7 +120,9 @@ def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path
     parsed = tyro.cli(TrainerConfig, default=build_trainer_config("dualdiff3d"), args=[
         f"{rro}.refiner-weights", str(weights), f"{rro}.refiner.noise-strength", "0.5",
         f"{rro}.refiner.timestep", "150", f"{rro}.refiner.process-size", "24", "32",
+        f"{rro}.cdw.weights.c-var", "0.1", f"{rro}.cdw.weights.c-proj", "0.6",  # the CDW weights, by term name
     ])
+    assert parsed.pipeline.datamanager.rro.cdw.weights == {"c_var": 0.1, "c_diff": 0.3, "c_proj": 0.6}
     options = parsed.pipeline.datamanager.rro.refiner
     assert options.load_arguments() == {"noise_strength": 0.5, "timestep": 150, "process_size": [24, 32]}
     refiner = make_refiner(parsed.pipeline.datamanager.rro, "cpu")

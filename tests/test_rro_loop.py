@@ -17,7 +17,7 @@ from nerfstudio.engine.optimizers import Optimizers
 
 from dualdiff3d_ns.method_configs import _optimizers
 from dualdiff3d_ns.model import DualDiff3DModelConfig
-from dualdiff3d_ns.rro.cdw import CDWConfig
+from dualdiff3d_ns.rro.cdw import CONFIDENCE_TERMS, CDWConfig
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
 from dualdiff3d_ns.rro.pool import PseudoViewPool
@@ -172,6 +172,19 @@ def test_a_fake_refiner_drives_a_round_through_the_protocol():
     for d in loop.decisions:
         assert d["mean_c_var"] == 1.0 and d["mean_c_diff"] == 1.0 and 0.0 <= d["mean_c_proj"] <= 1.0
         assert abs(d["mean_confidence"] - (0.5 + 0.5 * d["mean_c_proj"])) < 1e-5
+
+
+def test_a_registered_confidence_term_reaches_the_decision_log_and_summary(monkeypatch):
+    monkeypatch.setitem(CONFIDENCE_TERMS, "c_half", lambda x: torch.full_like(x.refined[0], 0.5))
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=True, refiner_factory=lambda device: _EchoRefiner())
+    loop.config.cdw.weights = {"c_var": 0.2, "c_diff": 0.3, "c_proj": 0.3, "c_half": 0.2}
+    loop.before_iteration(0, model, optimizers)
+    for d in loop.decisions:
+        assert d["mean_c_half"] == 0.5
+        assert abs(d["mean_confidence"] - (0.2 + 0.3 + 0.3 * d["mean_c_proj"] + 0.1)) < 1e-5
+    assert loop.summary()["cdw_weights"]["c_half"] == 0.2
 
 
 def test_a_factory_that_returns_no_refiner_is_refused_naming_the_protocol():

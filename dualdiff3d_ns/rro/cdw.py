@@ -6,7 +6,11 @@ Per pixel u of a novel view refined K times:
     C_diff(u) = exp(-β · d(u))           d = ‖I_refine(u) - I_low(u)‖₁ (over RGB)
     C_proj(u) = exp(-γ · e_proj(u))      e_proj = mean over valid reprojections into training views j of
                                           ‖I_refine(u) - I_ref^j(π_j(u, D_novel(u)))‖₁
-    M(u) = λ1·C_var + λ2·C_diff + λ3·C_proj,   λ = (0.2, 0.3, 0.5) (paper)
+    M(u) = Σ_term λ_term·C_term = 0.2·C_var + 0.3·C_diff + 0.5·C_proj (paper)
+
+A term is data: a function of one view's `ConfidenceInputs` registered under a name in `CONFIDENCE_TERMS` (with
+`@confidence_term(name)`) and a weight under that name in `CDWConfig.weights`; M, the decision log, tensorboard and
+the summaries pick the terms up by name. Adding a term = one function + one entry in the weights.
 
 Filtering: pixels with M < τ_pix get weight 0; a view whose mean M or kept-pixel fraction is too low is rejected.
 Everything here is a pure function of tensors; images are [3, H, W] (or batched [B, 3, H, W]) in [0, 1], cameras
@@ -17,8 +21,8 @@ image coordinates (j + 0.5, i + 0.5), as in nerfstudio's ray generation and gspl
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any, Dict, Optional, Tuple
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -29,7 +33,7 @@ from dualdiff3d_ns.geometry import backproject, project
 
 @dataclass
 class CDWConfig:
-    """Confidence-Driven Weighting: the terms of M, their weights and the pixel / image filters.
+    """Confidence-Driven Weighting: the terms of M and their weights, their sensitivities and the pixel / image filters.
 
     α, β, γ are not given by the paper. Each is set so that confidence falls to 1/e at a deviation that is clearly
     an artefact rather than noise: a per-channel standard deviation of 0.1 (≈25/255) across the K refinements
@@ -40,12 +44,9 @@ class CDWConfig:
 
     enabled: bool = True
     """False: the ablation "w/o CDW" — M ≡ 1 and no pixel or image is filtered."""
-    lambda_var: float = 0.2
-    """λ1, weight of the refine-variance confidence C_var (paper)."""
-    lambda_diff: float = 0.3
-    """λ2, weight of the pixel-discrepancy confidence C_diff (paper)."""
-    lambda_proj: float = 0.5
-    """λ3, weight of the reprojection confidence C_proj (paper); λ1 + λ2 + λ3 = 1."""
+    weights: Dict[str, float] = field(default_factory=lambda: dict(PAPER_WEIGHTS))
+    """λ of M = Σ λ_term·C_term, by term name in CONFIDENCE_TERMS; each >= 0, summing to 1 (paper: c_var 0.2 =
+    refine variance, c_diff 0.3 = pixel discrepancy, c_proj 0.5 = reprojection). M is summed in this order."""
     alpha: float = 1.0 / (3 * 0.1**2)
     """α of C_var = exp(-α·σ²), σ² summed over RGB: a per-channel std of 0.1 across the K samples gives 1/e."""
     beta: float = 1.0 / (3 * 0.2)
@@ -68,11 +69,7 @@ class CDWConfig:
     """Reproject into at most this many training views, the closest in pose (0 = all training views)."""
 
     def __post_init__(self) -> None:
-        lambdas = (self.lambda_var, self.lambda_diff, self.lambda_proj)
-        if min(lambdas) < 0 or abs(sum(lambdas) - 1.0) > 1e-6:
-            raise ValueError(
-                f"rro.cdw.lambda_var/lambda_diff/lambda_proj must be >= 0 and sum to 1 (paper: 0.2/0.3/0.5), got {lambdas}"
-            )
+        self.check_weights()
         for name in ("alpha", "beta", "gamma", "occlusion_tolerance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"rro.cdw.{name} must be >= 0, got {getattr(self, name)}")
@@ -80,8 +77,23 @@ class CDWConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"rro.cdw.{name} must be in [0, 1], got {getattr(self, name)}")
 
+    def check_weights(self) -> None:
+        """Every weight names a registered term, is >= 0, and they sum to 1. Also run by ConfidenceWeighting, as
+        presets set weights after construction."""
+        unknown = sorted(set(self.weights) - set(CONFIDENCE_TERMS))
+        if unknown:
+            raise ValueError(f"rro.cdw.weights: unknown confidence term(s) {unknown}; registered: "
+                             f"{sorted(CONFIDENCE_TERMS)} (add one with @confidence_term in dualdiff3d_ns/rro/cdw.py)")
+        values = list(self.weights.values())
+        if not values or min(values) < 0 or abs(sum(values) - 1.0) > 1e-6:
+            raise ValueError(f"rro.cdw.weights must be >= 0 and sum to 1 (paper: {PAPER_WEIGHTS}), got {self.weights}")
 
-# --------------------------------------------------------------------------- the three confidence terms
+
+PAPER_WEIGHTS: Dict[str, float] = {"c_var": 0.2, "c_diff": 0.3, "c_proj": 0.5}
+"""λ1, λ2, λ3 of the paper's M, the default of CDWConfig.weights."""
+
+
+# --------------------------------------------------------------------------- the paper's three confidence terms
 def refine_variance(samples: Tensor) -> Tensor:
     """σ²(u) = 1/K Σ_k ‖I^(k)(u) − Ī(u)‖² of K refinements [..., K, 3, H, W] -> [..., H, W] (summed over RGB)."""
     mean = samples.mean(dim=-4, keepdim=True)
@@ -161,9 +173,91 @@ def c_proj(e_proj: Tensor, num_valid: Tensor, gamma: float, unprojected_confiden
     return torch.where(num_valid > 0, conf, torch.full_like(conf, unprojected_confidence))
 
 
-def combine(cv: Tensor, cd: Tensor, cp: Tensor, lambdas: Tuple[float, float, float] = (0.2, 0.3, 0.5)) -> Tensor:
-    """The composite confidence M = λ1·C_var + λ2·C_diff + λ3·C_proj."""
-    return lambdas[0] * cv + lambdas[1] * cd + lambdas[2] * cp
+# --------------------------------------------------------------------------- terms as data
+@dataclass
+class ConfidenceInputs:
+    """Everything a confidence term may look at, for one refined novel view (shapes as in ConfidenceWeighting)."""
+
+    samples: Tensor
+    """The K refinements [K, 3, H, W]."""
+    refined: Tensor
+    """I_refine [3, H, W]: the mean of the K samples."""
+    low: Tensor
+    """I_low [3, H, W]: the render that was refined."""
+    depth: Tensor
+    """D_novel [H, W]: rendered z-depth of the novel camera."""
+    K: Tensor
+    """Pinhole intrinsics [3, 3] of the novel camera."""
+    camera_to_world: Tensor
+    """[3, 4] pose of the novel camera."""
+    ref_images: Union[Tensor, Sequence[Tensor]]
+    """I_ref^j [J, 3, H', W'] (or a list): the training views to reproject into."""
+    ref_Ks: Tensor
+    """[J, 3, 3] their intrinsics."""
+    ref_camera_to_worlds: Tensor
+    """[J, 3, 4] their poses."""
+    ref_depths: Optional[Union[Tensor, Sequence[Tensor]]]
+    """[J, H', W'] (or a list) their rendered depths: the occlusion test; None skips it."""
+    valid: Optional[Tensor]
+    """[H, W] bool, novel pixels with a surface to reproject (rendered opacity >= min_accumulation); None = all."""
+    config: CDWConfig
+    _reprojection: Optional[Tuple[Tensor, Tensor]] = field(default=None, repr=False)
+
+    def reprojection(self) -> Tuple[Tensor, Tensor]:
+        """(e_proj [H, W], N_u [H, W]) of `reprojection_error`, computed once per view."""
+        if self._reprojection is None:
+            self._reprojection = reprojection_error(
+                self.refined, self.depth, self.K, self.camera_to_world, self.ref_images, self.ref_Ks,
+                self.ref_camera_to_worlds, ref_depths=self.ref_depths,
+                occlusion_tolerance=self.config.occlusion_tolerance, valid=self.valid,
+            )
+        return self._reprojection
+
+
+ConfidenceTerm = Callable[[ConfidenceInputs], Tensor]
+"""A confidence term: one view's inputs -> per-pixel confidence [H, W] in [0, 1]."""
+
+CONFIDENCE_TERMS: Dict[str, ConfidenceTerm] = {}
+"""Every confidence term M can weigh, by the name CDWConfig.weights, the decision log and tensorboard use."""
+
+
+def confidence_term(name: str) -> Callable[[ConfidenceTerm], ConfidenceTerm]:
+    """Register a function as the confidence term `name` (give it a weight in CDWConfig.weights to use it)."""
+
+    def register(fn: ConfidenceTerm) -> ConfidenceTerm:
+        if name in CONFIDENCE_TERMS and CONFIDENCE_TERMS[name] is not fn:
+            raise ValueError(f"confidence term {name!r} is already registered ({CONFIDENCE_TERMS[name].__name__})")
+        CONFIDENCE_TERMS[name] = fn
+        return fn
+
+    return register
+
+
+@confidence_term("c_var")
+def refine_variance_confidence(x: ConfidenceInputs) -> Tensor:
+    """C_var = exp(-α·σ²): the K refinements agree."""
+    return c_var(x.samples, x.config.alpha)
+
+
+@confidence_term("c_diff")
+def pixel_discrepancy_confidence(x: ConfidenceInputs) -> Tensor:
+    """C_diff = exp(-β·‖I_refine − I_low‖₁): the refiner changed the render little."""
+    return c_diff(x.refined, x.low, x.config.beta)
+
+
+@confidence_term("c_proj")
+def reprojection_confidence(x: ConfidenceInputs) -> Tensor:
+    """C_proj = exp(-γ·e_proj): the training views that see the point agree with the refined colour."""
+    e_proj, num_valid = x.reprojection()
+    return c_proj(e_proj, num_valid, x.config.gamma, x.config.unprojected_confidence)
+
+
+def combine(terms: Dict[str, Tensor], weights: Dict[str, float]) -> Tensor:
+    """The composite confidence M = Σ λ_term·C_term, summed in the order of `weights`."""
+    m: Optional[Tensor] = None
+    for name, weight in weights.items():
+        m = weight * terms[name] if m is None else m + weight * terms[name]
+    return m
 
 
 # --------------------------------------------------------------------------- filtering and the per-view record
@@ -179,12 +273,15 @@ class CDWDecision:
     """Fraction of pixels with M >= τ_pix (the valid fraction after pixel-level filtering)."""
     projected_fraction: float
     """Fraction of pixels with at least one valid reprojection (N_u > 0)."""
-    mean_c_var: float
-    mean_c_diff: float
-    mean_c_proj: float
+    term_means: Dict[str, float] = field(default_factory=dict)
+    """Mean of each confidence term over the image, by term name."""
 
     def to_dict(self) -> Dict[str, Any]:
-        return asdict(self)
+        """Flat record for rro_log.jsonl: the fields, then mean_<term> per confidence term (mean_c_var, ...)."""
+        record = asdict(self)
+        means = record.pop("term_means")
+        record.update({f"mean_{name}": value for name, value in means.items()})
+        return record
 
 
 def filter_view(
@@ -201,24 +298,20 @@ def filter_view(
         reasons.append(f"mean M {mean_m:.3f} < {config.min_mean_confidence}")
     if not kept >= config.min_kept_fraction:
         reasons.append(f"kept pixels {kept:.3f} < {config.min_kept_fraction}")
-    terms = terms or {}
-    means = {k: float(terms[k].mean()) if k in terms else float("nan") for k in ("c_var", "c_diff", "c_proj")}
     decision = CDWDecision(
         accepted=not reasons,
         reason="; ".join(reasons) if reasons else "accepted",
         mean_confidence=mean_m,
         kept_fraction=kept,
         projected_fraction=projected,
-        mean_c_var=means["c_var"],
-        mean_c_diff=means["c_diff"],
-        mean_c_proj=means["c_proj"],
+        term_means={name: float(term.mean()) for name, term in (terms or {}).items()},
     )
     return mask, decision
 
 
 @dataclass
 class CDWResult:
-    """confidence_mask (filtered M, [H, W]), the raw M, its three terms and the accept/reject decision."""
+    """confidence_mask (filtered M, [H, W]), the raw M, its terms by name and the accept/reject decision."""
 
     confidence_mask: Tensor
     m: Tensor
@@ -228,9 +321,10 @@ class CDWResult:
 
 
 class ConfidenceWeighting:
-    """CDW for one refined novel view: the three terms, M, and the PSF filter. With CDW off, M ≡ 1."""
+    """CDW for one refined novel view: the weighted terms, M, and the PSF filter. With CDW off, M ≡ 1."""
 
     def __init__(self, config: CDWConfig):
+        config.check_weights()
         self.config = config
 
     def __call__(
@@ -253,18 +347,15 @@ class ConfidenceWeighting:
         h, w = refined.shape[-2:]
         if not cfg.enabled:
             ones = torch.ones(h, w, dtype=refined.dtype, device=refined.device)
-            decision = CDWDecision(True, "accepted (CDW off: M = 1)", 1.0, 1.0, float("nan"), 1.0, 1.0, 1.0)
+            decision = CDWDecision(True, "accepted (CDW off: M = 1)", 1.0, 1.0, float("nan"),
+                                   term_means={name: 1.0 for name in cfg.weights})
             return CDWResult(ones, ones, {}, torch.zeros(h, w, dtype=torch.long, device=refined.device), decision)
-        valid = accumulation >= cfg.min_accumulation if accumulation is not None else None
-        e_proj, num_valid = reprojection_error(
-            refined, depth, K, camera_to_world, ref_images, ref_Ks, ref_camera_to_worlds,
-            ref_depths=ref_depths, occlusion_tolerance=cfg.occlusion_tolerance, valid=valid,
+        inputs = ConfidenceInputs(
+            samples, refined, low, depth, K, camera_to_world, ref_images, ref_Ks, ref_camera_to_worlds, ref_depths,
+            valid=accumulation >= cfg.min_accumulation if accumulation is not None else None, config=cfg,
         )
-        terms = {
-            "c_var": c_var(samples, cfg.alpha),
-            "c_diff": c_diff(refined, low, cfg.beta),
-            "c_proj": c_proj(e_proj, num_valid, cfg.gamma, cfg.unprojected_confidence),
-        }
-        m = combine(terms["c_var"], terms["c_diff"], terms["c_proj"], (cfg.lambda_var, cfg.lambda_diff, cfg.lambda_proj))
+        _, num_valid = inputs.reprojection()  # N_u: the projected fraction of every decision
+        terms = {name: CONFIDENCE_TERMS[name](inputs) for name in cfg.weights}
+        m = combine(terms, cfg.weights)
         mask, decision = filter_view(m, cfg, terms, num_valid)
         return CDWResult(mask, m, terms, num_valid, decision)

@@ -129,7 +129,7 @@ class RROConfig:
     seed: int = 0
     """Seed of PSF sampling, the refiner's noise and the pseudo-view order (each a function of seed and step)."""
     num_logged_views: int = 2
-    """Candidates per round whose images (I_low, I_refine, reference, M, C_var, C_diff, C_proj) go to tensorboard."""
+    """Candidates per round whose images (I_low, I_refine, reference, M, each confidence term) go to tensorboard."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.real_view_ratio <= 1.0:

@@ -414,11 +414,11 @@ class RROLoop:
         self.decisions.append(record)
         self._log({"event": "decision", **record})
         verdict = "[green]accepted[/green]" if record["accepted"] else f"[red]rejected[/red] ({record['reason']})"
+        terms = " ".join(f"{name} {record['mean_' + name]:.2f}" for name in self.config.cdw.weights)
         CONSOLE.log(
             f"[RRO] round {record['round']} view {record['view']}: train {record['anchor']}→{record['partner']} "
             f"t={record['t']:+.2f}, ref {record['reference']}: mean M {record['mean_confidence']:.3f}, kept "
-            f"{record['kept_fraction']:.2f}, projected {record['projected_fraction']:.2f} (C_var {record['mean_c_var']:.2f} "
-            f"C_diff {record['mean_c_diff']:.2f} C_proj {record['mean_c_proj']:.2f}) -> {verdict}"
+            f"{record['kept_fraction']:.2f}, projected {record['projected_fraction']:.2f} ({terms}) -> {verdict}"
         )
 
     def _log_images(self, step: int, i: int, low: Tensor, refined: Tensor, ref: Tensor, result: CDWResult) -> None:
@@ -455,6 +455,7 @@ class RROLoop:
                                 for k, v in self.config.refiner.load_arguments().items()},
             "psf": self.config.psf.enabled,
             "cdw": self.config.cdw.enabled,
+            "cdw_weights": dict(self.config.cdw.weights),
             "history": self.history,
             "validation_curve": self.validation_curve,
         }
