@@ -1,5 +1,11 @@
-"""The paper's numbers (DualDiff3D §Implementation Details), defined once; configs and the harness take their
-defaults from here. Values the paper leaves open are documented where they are chosen, not here."""
+"""The paper's numbers and names (DualDiff3D §Implementation Details), defined once; configs and the harness take
+their defaults from here. Values the paper leaves open are documented where they are chosen, not here."""
+
+from typing import Literal, get_args
+
+RefinerMode = Literal["dualdiff", "difix"]
+"""The refiner's two modes: the two-branch DualDiff (SAA), and Difix-mode (one branch; the paper's ablation)."""
+REFINER_MODES = get_args(RefinerMode)
 
 PLAIN_ITERATIONS = 30_000
 """Plain 3DGS iterations before the first refinement round."""

@@ -36,7 +36,7 @@ ALLOWED: Dict[str, Set[str]] = {
     "jobs": {"base", "rasterize", "data", "refiner", "model", "rro", "methods", "jobs"},
 }
 # The one module of rro/ that builds a refiner (everything else in rro/ sees only the Refiner protocol).
-RRO_REFINER_FACTORY = f"{PACKAGE}.rro.refiner_factory"
+RRO_REFINER_FACTORY = f"{PACKAGE}.rro.refiner_factory"  # rro/refiner_protocol.py holds the protocol
 
 
 def _module_name(path: Path) -> str:

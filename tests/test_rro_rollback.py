@@ -12,7 +12,8 @@ from gsplat.strategy.ops import duplicate, remove
 
 from nerfstudio.engine.optimizers import AdamOptimizerConfig, Optimizers
 
-from dualdiff3d_ns.rro.rollback import RollbackCache, rebind_optimizers
+from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
+from dualdiff3d_ns.rro.rollback import RollbackCache
 
 NAMES = ("means", "scales", "quats", "features_dc", "features_rest", "opacities")
 

@@ -29,6 +29,7 @@ from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.data.sample_scene import SampleSceneConfig, write_sample_scene
 from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, val_is_held_out
 from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.geometry import closest_training_views
 from dualdiff3d_ns.method_configs import apply_overrides, build_trainer_config
 from dualdiff3d_ns.paper import TRIPLET_ITERATIONS, TRIPLET_VIEW_COUNTS
 from dualdiff3d_ns.refiner.train.triplets import (
@@ -41,7 +42,6 @@ from dualdiff3d_ns.refiner.train.triplets import (
     write_manifest,
     write_triplets_file,
 )
-from dualdiff3d_ns.rro.psf import closest_training_views
 
 
 @dataclass

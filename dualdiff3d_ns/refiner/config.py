@@ -9,11 +9,12 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass
-from typing import Any, Literal, get_args
+from typing import Any
 
 import torch
 
 from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.paper import REFINER_MODES, RefinerMode
 
 # diffusers `UNet2DConditionModel` config of sd-turbo (= SD 2.1 layout; `attention_head_dim` holds head counts).
 SD_TURBO_UNET_CONFIG: dict[str, Any] = {
@@ -140,9 +141,7 @@ SIZE_PRESETS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "tiny": (TINY_UNET_CONFIG, TINY_VAE_CONFIG),
 }
 
-RefinerMode = Literal["dualdiff", "difix"]
-"""The refiner's two modes: the two-branch DualDiff (SAA) and Difix-mode (one branch, the ablation)."""
-MODES = get_args(RefinerMode)
+MODES = REFINER_MODES
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 

@@ -10,7 +10,8 @@ from dualdiff3d_ns.rro.cdw import CDWConfig, CDWDecision, ConfidenceWeighting
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 from dualdiff3d_ns.rro.psf import PSFCandidates, PSFConfig, PSFSampler, RandomPoseSampler, make_sampler
-from dualdiff3d_ns.rro.rollback import RollbackCache, rebind_optimizers
+from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
+from dualdiff3d_ns.rro.rollback import RollbackCache
 from dualdiff3d_ns.rro.schedule import RROSchedule, ValidationMonitor
 
 __all__ = [

@@ -7,14 +7,75 @@ leaves open (α, β, γ, thresholds, η, the real-view ratio, candidate counts) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Any, Dict, Literal, Optional, Tuple
 
+from dualdiff3d_ns.paper import (
+    NUM_REFINE_SAMPLES,
+    PLAIN_ITERATIONS,
+    REFINE_EVERY,
+    REFINER_MODES,
+    ROLLBACK_PATIENCE,
+    VALIDATE_EVERY,
+    RefinerMode,
+)
 from dualdiff3d_ns.rro.cdw import CDWConfig
+from dualdiff3d_ns.rro.errors import RROConfigError
 from dualdiff3d_ns.rro.psf import PSFConfig
 
 ValidationViews = Literal["auto", "held-out", "train", "leave-one-out"]
+
+
+@dataclass
+class RefinerOptions:
+    """Refiner settings for the RRO loop, passed by name to `dualdiff3d_ns.refiner.load_refiner`; None keeps the
+    checkpoint's value (see DualDiffConfig in dualdiff3d_ns/refiner/config.py for each field's meaning).
+
+    Only settings that may differ from what the weights were trained or saved with are here: layout fields (size,
+    UNet / VAE configs, LoRA rank, prompt) must match the weights. K is rro.num_refine_samples, the mode
+    rro.refiner_mode and the weights rro.refiner_weights.
+    """
+
+    timestep: Optional[int] = None
+    """Fixed denoising timestep t of the single step (Difix and our checkpoints: 199)."""
+    noise_strength: Optional[float] = None
+    """Forward-process noise added at t, in [0, 1] (0 = Difix: the clean latent is x_t); it makes the K samples
+    differ beyond the VAE posterior sample, i.e. it drives C_var."""
+    gamma: Optional[float] = None
+    """Scale of the encoder activations fed to the VAE skip convs (Difix: 1)."""
+    ignore_skip: Optional[bool] = None
+    """Decode without the encoder->decoder skips (Difix ignore_skip)."""
+    process_size: Optional[Tuple[int, int]] = None
+    """(H, W) views are resized to for refining and back afterwards (Difix's script: 576 1024)."""
+    pad_multiple: Optional[int] = None
+    """Inputs are reflect-padded to a multiple of this (at least the VAE's down-sampling factor) and cropped back."""
+    dtype: Optional[Literal["auto", "float32", "bfloat16", "float16"]] = None
+    """Weight dtype: auto = bfloat16 on CUDA, float32 on CPU."""
+    autocast: Optional[bool] = None
+    """Run under bf16 autocast on CUDA (never on CPU)."""
+    merge_lora: Optional[bool] = None
+    """Fold the decoder LoRA into its base weights after loading (faster inference)."""
+    sdpa_backends: Optional[Tuple[str, ...]] = None
+    """SDPA kernels allowed in the UNets, by torch.nn.attention.SDPBackend name (FLASH_ATTENTION, EFFICIENT_ATTENTION,
+    CUDNN_ATTENTION, MATH)."""
+    channels_last: Optional[bool] = None
+    """Keep the UNet / VAE convolutions in channels_last memory format."""
+    cuda_graph: Optional[bool] = None
+    """Replay the structure UNet from captured CUDA graphs, one per input shape (CUDA only)."""
+    base_model: Optional[Path] = None
+    """Difix training .pkl weights only: the sd-turbo (or Difix) folder holding the VAE base weights and text encoder."""
+    local_files_only: Optional[bool] = None
+    """Hub-id weights: True uses the local hub cache only, False may download (None: as HF_HUB_OFFLINE says)."""
+
+    def load_arguments(self) -> Dict[str, Any]:
+        """The keyword arguments for load_refiner: every field that is set (sequences as lists)."""
+        arguments = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is not None:
+                arguments[f.name] = list(value) if isinstance(value, tuple) else value
+        return arguments
 
 
 @dataclass
@@ -23,21 +84,24 @@ class RROConfig:
 
     enabled: bool = True
     """False: no refinement rounds (the model trains on the real views only)."""
-    refine_start: int = 30_000
+    refine_start: int = PLAIN_ITERATIONS
     """Plain 3DGS iterations before the first refinement round (paper: 30k)."""
-    refine_every: int = 2_000
+    refine_every: int = REFINE_EVERY
     """Iterations between refinement rounds (paper: 2k)."""
     refine_stop: Optional[int] = None
     """No round starts at or after this iteration; None = the trainer's last iteration (paper: 60k = max_num_iterations)."""
-    num_refine_samples: int = 3
+    num_refine_samples: int = NUM_REFINE_SAMPLES
     """K: refinements per novel view; their mean is I_refine and their variance gives C_var (paper: 3)."""
     refine_batch_size: int = 4
     """Novel views refined in one refiner call (each with its K samples); lower it if the refiner runs out of memory."""
     refiner_weights: Optional[Path] = None
     """Refiner checkpoint folder given to dualdiff3d_ns.refiner.load_refiner (None: its default). Referenced, never
     copied into scene checkpoints."""
-    refiner_mode: Literal["dualdiff", "difix"] = "dualdiff"
+    refiner_mode: RefinerMode = "dualdiff"
     """Refiner: the two-branch DualDiff, or Difix-mode (the ablation with Difix's single-branch reference use)."""
+    refiner: RefinerOptions = field(default_factory=RefinerOptions)
+    """Refiner settings over the checkpoint's (noise_strength, timestep, dtype, cuda_graph, ...); None = the
+    checkpoint's value."""
     psf: PSFConfig = field(default_factory=PSFConfig)
     """Progressive Sampling and Filtering: where candidate novel cameras come from."""
     cdw: CDWConfig = field(default_factory=CDWConfig)
@@ -51,7 +115,7 @@ class RROConfig:
     lpips_weight: float = 0.1
     """η of L_refine = Σ M·|I_refine − I_rend|₁ / Σ M + η·LPIPS. Not given by the paper; 0.1 keeps η·LPIPS (typ.
     0.2-0.5 on sparse-view renders) of the order of the masked L1 (typ. 0.03-0.1)."""
-    validate_every: int = 500
+    validate_every: int = VALIDATE_EVERY
     """Iterations between validations after a round starts (paper: 500)."""
     validation_views: ValidationViews = "auto"
     """Which views the rollback validates on (state it in results tables). held-out: real views that are neither
@@ -60,7 +124,7 @@ class RROConfig:
     has such views, else train. The test split is never used."""
     leave_one_out_index: int = 0
     """validation_views=leave-one-out: index (in the training split) of the withheld view."""
-    rollback_patience: int = 3
+    rollback_patience: int = ROLLBACK_PATIENCE
     """Consecutive validations that fail to beat the round's best PSNR before rolling back (paper: 3)."""
     rollback_min_delta: float = 0.0
     """A validation improves when its PSNR beats the round's best by more than this (dB)."""
@@ -71,20 +135,20 @@ class RROConfig:
     seed: int = 0
     """Seed of PSF sampling, the refiner's noise and the pseudo-view order (each a function of seed and step)."""
     num_logged_views: int = 2
-    """Candidates per round whose images (I_low, I_refine, reference, M, C_var, C_diff, C_proj) go to tensorboard."""
+    """Candidates per round whose images (I_low, I_refine, reference, M, each confidence term) go to tensorboard."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.real_view_ratio <= 1.0:
-            raise ValueError(f"rro.real_view_ratio must be in (0, 1], got {self.real_view_ratio}")
+            raise RROConfigError(f"rro.real_view_ratio must be in (0, 1], got {self.real_view_ratio}")
         if self.num_refine_samples < 1:
-            raise ValueError(f"rro.num_refine_samples must be >= 1, got {self.num_refine_samples}")
+            raise RROConfigError(f"rro.num_refine_samples must be >= 1, got {self.num_refine_samples}")
         if self.refine_batch_size < 1:
-            raise ValueError(f"rro.refine_batch_size must be >= 1, got {self.refine_batch_size}")
+            raise RROConfigError(f"rro.refine_batch_size must be >= 1, got {self.refine_batch_size}")
         if self.lpips_weight < 0 or self.pseudo_view_loss_weight < 0:
-            raise ValueError("rro.lpips_weight and rro.pseudo_view_loss_weight must be >= 0")
+            raise RROConfigError("rro.lpips_weight and rro.pseudo_view_loss_weight must be >= 0")
         if self.validation_views not in ("auto", "held-out", "train", "leave-one-out"):
-            raise ValueError(
+            raise RROConfigError(
                 f"rro.validation_views must be auto, held-out, train or leave-one-out, got {self.validation_views!r}"
             )
-        if self.refiner_mode not in ("dualdiff", "difix"):
-            raise ValueError(f"rro.refiner_mode must be 'dualdiff' or 'difix', got {self.refiner_mode!r}")
+        if self.refiner_mode not in REFINER_MODES:
+            raise RROConfigError(f"rro.refiner_mode must be one of {REFINER_MODES}, got {self.refiner_mode!r}")

@@ -10,7 +10,6 @@ splatfacto's densification still needs the ``info`` of that iteration's render a
 from __future__ import annotations
 
 import json
-import math
 import time
 import warnings
 from contextlib import contextmanager
@@ -23,16 +22,20 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.geometry import intrinsics_matrix, make_cameras, pose_distance, scene_scale
+from dualdiff3d_ns.torch_utils import psnr
 from dualdiff3d_ns.rro.cdw import ConfidenceWeighting, CDWResult
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.pool import PseudoViewPool
-from dualdiff3d_ns.rro.psf import PSFCandidates, make_sampler, pose_distance, scene_scale
-from dualdiff3d_ns.rro.rollback import RollbackCache, rebind_optimizers
+from dualdiff3d_ns.rro.psf import PSFCandidates, make_sampler
+from dualdiff3d_ns.rro.refiner_protocol import Refiner
+from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
+from dualdiff3d_ns.rro.rollback import RollbackCache
 from dualdiff3d_ns.rro.schedule import RROSchedule, ValidationMonitor
 
 
@@ -81,30 +84,6 @@ def to_float_rgb(image: Tensor, background: Optional[Tensor] = None) -> Tensor:
     return img[..., :3]
 
 
-def psnr(prediction: Tensor, target: Tensor) -> float:
-    mse = float(torch.mean((prediction.float() - target.float()) ** 2))
-    return float("inf") if mse == 0 else -10.0 * math.log10(mse)
-
-
-def intrinsics_matrix(cameras: Cameras) -> Tensor:
-    """Pinhole K [N, 3, 3] of nerfstudio cameras."""
-    return cameras.get_intrinsics_matrices()
-
-
-def make_cameras(camera_to_worlds: Tensor, intrinsics: Tensor, sizes: Tensor) -> Cameras:
-    """nerfstudio perspective cameras from c2w [N, 3, 4], intrinsics [N, 4] (fx, fy, cx, cy), sizes [N, 2] (W, H)."""
-    return Cameras(
-        camera_to_worlds=camera_to_worlds.float(),
-        fx=intrinsics[:, 0:1].float(),
-        fy=intrinsics[:, 1:2].float(),
-        cx=intrinsics[:, 2:3].float(),
-        cy=intrinsics[:, 3:4].float(),
-        width=sizes[:, 0:1].long(),
-        height=sizes[:, 1:2].long(),
-        camera_type=CameraType.PERSPECTIVE,
-    )
-
-
 def _gray(x: Tensor) -> Tensor:
     """[H, W] map in [0, 1] -> [H, W, 3] for tensorboard."""
     return x.float().clamp(0, 1)[..., None].expand(*x.shape, 3).cpu()
@@ -120,7 +99,7 @@ class RROLoop:
         train_views: ViewSet,
         validation_views: ViewSet,
         validation_mode: str,
-        refiner_factory: Optional[Callable[[torch.device], Any]] = None,
+        refiner_factory: Optional[Callable[[torch.device], Refiner]] = None,
     ):
         self.config = config
         self.pool = pool
@@ -132,7 +111,7 @@ class RROLoop:
         self.cache = RollbackCache(storage_device="cpu" if config.rollback_storage == "cpu" else None)
         self.monitor = ValidationMonitor(config.rollback_patience, config.rollback_min_delta)
         self._refiner_factory = refiner_factory
-        self._refiner = None
+        self._refiner: Optional[Refiner] = None  # built by the factory at the first round (GPU memory until then)
         self.schedule: Optional[RROSchedule] = None
         self.log_path: Optional[Path] = None
         self._bound_step: Optional[int] = None
@@ -170,11 +149,18 @@ class RROLoop:
         )
 
     @property
-    def refiner(self):
+    def refiner(self) -> Refiner:
         if self._refiner is None:
             if self._refiner_factory is None:
                 raise RuntimeError("RROLoop has no refiner factory")
-            self._refiner = self._refiner_factory(self._device)
+            refiner = self._refiner_factory(self._device)
+            if not isinstance(refiner, Refiner):
+                raise TypeError(
+                    f"the RRO refiner factory returned a {type(refiner).__name__}, which has no "
+                    "refine(rendered [B,3,H,W], refs [B,3,H,W], num_samples, generator) -> [B,K,3,H,W] "
+                    "(dualdiff3d_ns.rro.refiner_protocol.Refiner)"
+                )
+            self._refiner = refiner
         return self._refiner
 
     # ------------------------------------------------------------------ the training callback
@@ -425,11 +411,11 @@ class RROLoop:
         self.decisions.append(record)
         self._log({"event": "decision", **record})
         verdict = "[green]accepted[/green]" if record["accepted"] else f"[red]rejected[/red] ({record['reason']})"
+        terms = " ".join(f"{name} {record['mean_' + name]:.2f}" for name in self.config.cdw.weights)
         CONSOLE.log(
             f"[RRO] round {record['round']} view {record['view']}: train {record['anchor']}→{record['partner']} "
             f"t={record['t']:+.2f}, ref {record['reference']}: mean M {record['mean_confidence']:.3f}, kept "
-            f"{record['kept_fraction']:.2f}, projected {record['projected_fraction']:.2f} (C_var {record['mean_c_var']:.2f} "
-            f"C_diff {record['mean_c_diff']:.2f} C_proj {record['mean_c_proj']:.2f}) -> {verdict}"
+            f"{record['kept_fraction']:.2f}, projected {record['projected_fraction']:.2f} ({terms}) -> {verdict}"
         )
 
     def _log_images(self, step: int, i: int, low: Tensor, refined: Tensor, ref: Tensor, result: CDWResult) -> None:
@@ -462,8 +448,11 @@ class RROLoop:
             "pool_size": len(self.pool),
             "refiner_mode": self.config.refiner_mode,
             "refiner_weights": str(self.config.refiner_weights) if self.config.refiner_weights else None,
+            "refiner_options": {k: str(v) if isinstance(v, Path) else v
+                                for k, v in self.config.refiner.load_arguments().items()},
             "psf": self.config.psf.enabled,
             "cdw": self.config.cdw.enabled,
+            "cdw_weights": dict(self.config.cdw.weights),
             "history": self.history,
             "validation_curve": self.validation_curve,
         }

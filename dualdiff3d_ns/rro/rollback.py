@@ -18,7 +18,7 @@ from typing import Any, Dict, Mapping, MutableMapping, Optional, Union
 import torch
 from torch import Tensor
 
-from dualdiff3d_ns.gaussian_optimizers import optimizer_dict, rebind_optimizers, single_param
+from dualdiff3d_ns.gaussian_optimizers import optimizer_dict, single_param
 
 OptimizerDict = Mapping[str, torch.optim.Optimizer]
 

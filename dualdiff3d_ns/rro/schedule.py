@@ -10,19 +10,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Dict, List, Literal, Optional
 
+from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
+from dualdiff3d_ns.rro.errors import RROConfigError
+
 
 @dataclass(frozen=True)
 class RROSchedule:
     """Rounds at refine_start + r·refine_every for r = 0, 1, ... while the step is < refine_stop."""
 
-    refine_start: int = 30_000
-    refine_every: int = 2_000
-    refine_stop: int = 60_000
-    validate_every: int = 500
+    refine_start: int = PLAIN_ITERATIONS
+    refine_every: int = REFINE_EVERY
+    refine_stop: int = TOTAL_ITERATIONS
+    validate_every: int = VALIDATE_EVERY
 
     def __post_init__(self) -> None:
         if self.refine_start < 0 or self.refine_every < 1 or self.validate_every < 1:
-            raise ValueError(
+            raise RROConfigError(
                 f"RRO schedule needs refine_start >= 0, refine_every >= 1, validate_every >= 1; got {self}"
             )
 
@@ -63,7 +66,7 @@ class ValidationMonitor:
 
     def __init__(self, patience: int = 3, min_delta: float = 0.0):
         if patience < 1:
-            raise ValueError(f"rollback patience must be >= 1, got {patience}")
+            raise RROConfigError(f"rollback patience must be >= 1, got {patience}")
         self.patience = patience
         self.min_delta = min_delta
         self.watching = False

@@ -23,10 +23,9 @@ import torch.distributed as dist
 import tyro
 
 from dualdiff3d_ns.errors import DualDiff3DError
-from dualdiff3d_ns.paper import REFINER_TRAIN_STEPS
+from dualdiff3d_ns.paper import REFINER_TRAIN_STEPS, RefinerMode
 from dualdiff3d_ns.torch_utils import default_device
 from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
-from ..config import RefinerMode
 from ..model import DualDiffRefiner
 from .forward import TrainableAutoencoder, TrainableRefiner
 from .losses import RefinerLoss, RefinerLossConfig
