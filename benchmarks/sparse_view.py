@@ -48,8 +48,9 @@ if __package__ in (None, ""):  # run as a file (python benchmarks/sparse_view.py
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     __package__ = "benchmarks"  # noqa: A001 - PEP 366, so the relative imports below work in both cases
 
+from dualdiff3d_ns.presets import PRESET_DIR, find_preset  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS_DIR = REPO / "configs"
 DEFAULT_DATA_ROOT = REPO.parent / "shared" / "data" / "llff"
 DEFAULT_RUNS_DIR = REPO / "outputs" / "sparse_view"
 SCHEMA_VERSION = 1
@@ -69,7 +70,7 @@ class BenchmarkError(ValueError):
 # ---------------------------------------------------------------------------------------------------------- methods
 @dataclass(frozen=True)
 class BenchmarkMethod:
-    """One compared method: a registered nerfstudio method or a preset of configs/, plus dotted overrides."""
+    """One compared method: a registered nerfstudio method or a preset (presets.find_preset), plus dotted overrides."""
 
     base: str
     """ns-train method name (dualdiff3d, dualdiff3d-plain, splatfacto, ...) or a preset name / .yaml path."""
@@ -90,7 +91,7 @@ METHODS: Dict[str, BenchmarkMethod] = {
     "dualdiff3d": BenchmarkMethod("dualdiff3d", "DualDiff3D", {f"{RRO}.refiner_mode": "dualdiff"}),
     "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
 }
-"""Methods by benchmark name. Any other name is looked up as a preset of configs/ (e.g. the ablation presets)."""
+"""Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
 MAIN_METHODS = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d")
 """The three columns of the paper's main table, in its order."""
 
@@ -119,27 +120,11 @@ ABLATION: Tuple[AblationVariant, ...] = tuple(
 ABLATION_VIEWS = 3
 
 
-def preset_file(name: str) -> Optional[Path]:
-    """The .yaml of a preset: a path, or a name in this checkout's configs/ (or the installed presets)."""
-    path = Path(name)
-    if path.suffix in (".yaml", ".yml"):
-        return path if path.is_file() else None
-    candidate = CONFIGS_DIR / f"{name}.yaml"
-    if candidate.is_file():
-        return candidate
-    try:
-        from dualdiff3d_ns.method_configs import PresetError, preset_path
-
-        return preset_path(name)
-    except (ImportError, PresetError):
-        return None
-
-
 def resolve_method(name: str) -> BenchmarkMethod:
     """The benchmark method called `name`: an entry of METHODS, else a preset, else a registered nerfstudio method."""
     if name in METHODS:
         return METHODS[name]
-    if preset_file(name) is not None:
+    if find_preset(name) is not None:
         return BenchmarkMethod(name, name)
     return BenchmarkMethod(name, name)  # a registered method (splatfacto, ...): checked when its config is built
 
@@ -149,7 +134,7 @@ def base_config(method: BenchmarkMethod) -> Any:
     from dualdiff3d_ns import method_configs
     from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 
-    preset = preset_file(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
+    preset = find_preset(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
     if method.base in ("dualdiff3d", "dualdiff3d-plain"):
         config = method_configs.build_trainer_config(method.base)
     elif preset is not None:
@@ -160,7 +145,7 @@ def base_config(method: BenchmarkMethod) -> Any:
         if method.base not in all_methods:
             raise BenchmarkError(
                 f"method {method.base!r}: not a benchmark method ({', '.join(METHODS)}), not a preset of "
-                f"{CONFIGS_DIR} and not a registered nerfstudio method"
+                f"{PRESET_DIR} and not a registered nerfstudio method"
             )
         config = copy.deepcopy(all_methods[method.base])
     if not isinstance(config.pipeline.datamanager.dataparser, LLFFDataParserConfig):
@@ -171,7 +156,7 @@ def base_config(method: BenchmarkMethod) -> Any:
 
 def launcher(method: BenchmarkMethod) -> List[str]:
     """The console script (and its first argument) that trains the method."""
-    preset = preset_file(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
+    preset = find_preset(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
     if preset is not None:
         return [*tool("dualdiff3d-train"), str(preset)]
     return [*tool("ns-train"), method.base]

@@ -1,10 +1,10 @@
-"""The nerfstudio methods of this plugin, in one place, and the presets of ``configs/`` built on them.
+"""The nerfstudio methods of this plugin, in one place, and the presets built on them (``dualdiff3d_ns/configs/``).
 
 ``dualdiff3d``        3DGS + the RRO loop with the DualDiff refiner (paper §DualDiff3D).
 ``dualdiff3d-plain``  the same model, data and schedule with refinement off: the plain-3DGS baseline.
 
 Both are registered with nerfstudio through the ``nerfstudio.method_configs`` entry points in pyproject.toml, so
-``ns-train dualdiff3d --data SCENE`` works. A preset (``configs/*.yaml``: a base method plus dotted overrides, e.g.
+``ns-train dualdiff3d --data SCENE`` works. A preset (a ``.yaml`` file: a base method plus dotted overrides, e.g.
 per dataset / view count / ablation) is loaded with :func:`load_preset`, by ``dualdiff3d-train PRESET`` and by the
 benchmarks.
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, Dict, List, Union
+from typing import Any, Dict, Union
 
 import torch
 import yaml
@@ -28,10 +28,8 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.model import DualDiff3DModelConfig
-
-PRESET_DIR = Path(__file__).resolve().parents[1] / "configs"
-"""The repository's top-level ``configs/`` (the package is installed editable from its checkout, see README);
-any other preset file is given by path."""
+# The preset lookup lives in presets.py (no nerfstudio import); re-exported: load_preset's callers find it here.
+from dualdiff3d_ns.presets import PRESET_DIR, PresetError, find_preset, list_presets, preset_path  # noqa: F401
 
 PAPER_ITERATIONS = 60_000
 """30k plain iterations + 30k with a refinement round every 2k (paper §Implementation Details)."""
@@ -109,24 +107,6 @@ dualdiff3d_plain = MethodSpecification(
 
 
 # ---------------------------------------------------------------------- presets
-class PresetError(ValueError):
-    """A preset file is missing or names a field the config does not have."""
-
-
-def list_presets() -> List[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
-
-
-def preset_path(name_or_path: Union[str, Path]) -> Path:
-    path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") and path.is_file():
-        return path
-    candidate = PRESET_DIR / f"{name_or_path}.yaml"
-    if candidate.is_file():
-        return candidate
-    raise PresetError(f"preset {str(name_or_path)!r} not found: give a .yaml path or one of {list_presets()}")
-
-
 def apply_overrides(config: Any, overrides: Dict[str, Any], source: str = "overrides") -> Any:
     """Set dotted fields (``pipeline.model.num_random: 5000``) on a nested config dataclass, in place."""
     for dotted, value in overrides.items():

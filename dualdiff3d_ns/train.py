@@ -1,4 +1,6 @@
-"""``dualdiff3d-train PRESET [ns-train flags...]``: train a preset of ``configs/`` with nerfstudio's own trainer.
+"""``dualdiff3d-train PRESET [ns-train flags...]``: train a preset with nerfstudio's own trainer.
+
+PRESET is the name of a shipped preset (``dualdiff3d_ns/configs/``) or the path of a .yaml file.
 
 The preset gives the defaults; every ns-train flag after it still applies (``--data``, ``--max-num-iterations``,
 ``--pipeline.model.*``, dataparser subcommands, ...). Training itself is ``nerfstudio.scripts.train.main``.

@@ -129,7 +129,7 @@ def test_ablation_presets_are_the_papers_grid():
 
     seen = set()
     for variant in sv.ABLATION:
-        config = load_preset(sv.CONFIGS_DIR / f"{variant.preset}.yaml")
+        config = load_preset(variant.preset)
         rro = sv.get_field(config, sv.RRO)
         assert (rro.refiner_mode, rro.psf.enabled, rro.cdw.enabled) == (variant.refiner, variant.psf, variant.cdw)
         assert sv.get_field(config, f"{sv.DATAPARSER}.split.num_train_views") == sv.ABLATION_VIEWS

@@ -1,10 +1,16 @@
-"""Methods and presets: every preset of configs/ builds a TrainerConfig; bad presets fail with one clear error."""
+"""Methods and presets: every shipped preset builds a TrainerConfig; presets ship inside the package (a plain
+`pip install` has them); bad presets fail with one clear error."""
 
 from __future__ import annotations
 
+import importlib.resources
+from pathlib import Path
+
 import pytest
 
+import dualdiff3d_ns
 from dualdiff3d_ns.method_configs import PresetError, apply_overrides, build_trainer_config, list_presets, load_preset
+from dualdiff3d_ns.presets import PRESET_DIR, preset_path
 
 
 def test_both_methods_share_model_and_schedule_and_differ_only_in_refinement():
@@ -19,6 +25,17 @@ def test_both_methods_share_model_and_schedule_and_differ_only_in_refinement():
 def test_every_preset_loads(name):
     config = load_preset(name)
     assert config.method_name in ("dualdiff3d", "dualdiff3d-plain")
+
+
+def test_presets_are_package_data_found_by_name_without_the_checkout(tmp_path, monkeypatch):
+    """The presets are the package's own files (importlib.resources), not a folder beside an editable checkout."""
+    shipped = importlib.resources.files(dualdiff3d_ns) / "configs"
+    names = sorted(Path(entry.name).stem for entry in shipped.iterdir() if entry.name.endswith(".yaml"))
+    assert names == list_presets() and {"llff-3view", "sample-scene"} <= set(names)
+    assert PRESET_DIR == Path(dualdiff3d_ns.__file__).resolve().parent / "configs"
+    monkeypatch.chdir(tmp_path)  # found by name from any working directory
+    assert preset_path("llff-3view") == PRESET_DIR / "llff-3view.yaml"
+    assert load_preset("llff-3view").pipeline.datamanager.dataparser.split.num_train_views == 3
 
 
 def test_sample_scene_preset_values_reach_nested_dataclasses_and_dicts():

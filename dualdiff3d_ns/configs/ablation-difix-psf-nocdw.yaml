@@ -1,5 +1,5 @@
 # Paper ablation (b), LLFF 3 views: Difix-mode refiner, PSF on, CDW off (M = 1, nothing filtered); paper schedule.
-# benchmarks/sparse_view.py --ablation trains all eight ablation-* presets.
+# dualdiff3d-sparse-view --ablation trains all eight ablation-* presets.
 method: dualdiff3d
 overrides:
   pipeline.datamanager.dataparser.split.num_train_views: 3

@@ -1,5 +1,5 @@
 # Paper ablation (a), LLFF 3 views: Difix-mode refiner, PSF off (random poses near the training cameras), CDW off (M = 1, nothing filtered); paper schedule.
-# benchmarks/sparse_view.py --ablation trains all eight ablation-* presets.
+# dualdiff3d-sparse-view --ablation trains all eight ablation-* presets.
 method: dualdiff3d
 overrides:
   pipeline.datamanager.dataparser.split.num_train_views: 3
