@@ -15,7 +15,7 @@ finished. Back on the dev machine `--unpack DIR` extracts the tars into the stat
     d  DropGaussian and DualDiff3D + DropGaussian on fern and flower
     e  fern at the paper's 60k schedule (resumes from the checkpoint the harness keeps, when one comes back)
 
-Harness steps (b-e) are resumable within a call through sparse_view.py's own results file and deadline; a run not
+Harness steps (b-e) are resumable within a call through the harness's own results file and deadline; a run not
 finished when the call ends starts again in the next call (the machine starts bare). `--tiny` is the CPU dry run of
 the whole script (tests/test_gpu_campaign.py): the sample scene, tiny refiner, a few iterations.
 """
@@ -37,6 +37,9 @@ from typing import Dict, List, Optional
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_STATE_DIR = REPO / "benchmarks" / "gpu_results"
+HARNESS = "dualdiff3d_ns.jobs.benchmarks.sparse_view"
+"""The harness (dualdiff3d-sparse-view), run as ``python -m`` from the checkout: the package's code, found without
+PATH (the GPU machine's --target install has no console scripts on it)."""
 TINY_HARNESS = ["--downscale-factor", "1", "--refine-every", "20", "--validate-every", "10",
                 "--set", "pipeline.model.rasterizer_backend=torch", "--set", "pipeline.model.num_downscales=0",
                 "--set", "pipeline.model.num_random=500", "--set", "pipeline.model.warmup_length=5",
@@ -64,7 +67,7 @@ def _py() -> str:
 
 
 def _harness(out: Path, scene: str, methods: List[str], iters: int, args: argparse.Namespace) -> List[str]:
-    cmd = [_py(), str(REPO / "benchmarks" / "sparse_view.py"), "--out", str(out), "--data-root", str(args.data_root),
+    cmd = [_py(), "-m", HARNESS, "--out", str(out), "--data-root", str(args.data_root),
            "--scene-names", scene, "--views", "3", "--methods", *methods, "--iters", str(iters),
            "--runs-dir", str(args.runs_dir / out.stem), "--deadline-minutes", "0"]  # set when the step starts
     if args.tiny:

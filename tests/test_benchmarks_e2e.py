@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from benchmarks import sparse_view as sv
+from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
 
 pytestmark = pytest.mark.slow
 
@@ -41,8 +41,8 @@ def bench(tmp_path_factory, lpips_weights_dir):
     root = tmp_path_factory.mktemp("bench")
     run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
          "--num-views", "16"], timeout=300)
-    cmd = [sys.executable, "benchmarks/sparse_view.py", "--data-root", str(root / "scenes"), "--views", "4",
-           "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
+    cmd = [sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
+           "--views", "4", "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
            "--validate-every", "10", *TINY, "--runs-dir", str(root / "runs"), "--out", str(root / "out" / "results.jsonl"),
            "--bundle", str(root / "out" / "bundle.tar")]
     first = run(cmd)
@@ -90,7 +90,7 @@ def test_report_renders_table_and_grid_from_the_bundle(bench):
         names = tar.getnames()
     assert "results.jsonl" in names and sum(n.endswith(".png") for n in names) == 5
     out = bench["root"] / "docs" / "results.md"
-    run([sys.executable, "benchmarks/report.py", str(bundle), "--out", str(out)], timeout=300)
+    run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.report", str(bundle), "--out", str(out)], timeout=300)
     text = out.read_text()
     table = text.split("## Main table")[1].split("##")[0]
     assert "| 3DGS (ours) |" in table and "| DualDiff3D (ours) |" in table and "*16.34*" in table

@@ -1,6 +1,6 @@
-"""The benchmark report (benchmarks/report.py): paper-style means ± std over seeds of scene means, compared on the
-runs every method finished, the paper's numbers beside ours marked as reported, the RRO overhead over plain 3DGS,
-and a markdown page with a PSNR plot and per-scene image grids, from result files or GPU bundles."""
+"""The benchmark report (dualdiff3d-report): paper-style means ± std over seeds of scene means, compared on the runs
+every method finished, the paper's numbers beside ours marked as reported, the RRO overhead over plain 3DGS, and a
+markdown page with a PSNR plot and per-scene image grids, from result files or GPU bundles."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from benchmarks import report
-from benchmarks import sparse_view as sv
+from dualdiff3d_ns.jobs.benchmarks import report
+from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
 
 
 def _record(scene, views, method, seed, psnr, wall=100.0, refine=None, images=None, **kw):

@@ -1,4 +1,4 @@
-"""The sparse-view harness (benchmarks/sparse_view.py): every method of a comparison gets the same split, seed and
+"""The sparse-view harness (dualdiff3d-sparse-view): every method of a comparison gets the same split, seed and
 schedule; the command lines it builds are the configs it means; the paper's schedule and ablation grid are what it
 runs; results are validated and finished runs are not run twice."""
 
@@ -11,7 +11,7 @@ import pytest
 import torch
 import tyro
 
-from benchmarks import sparse_view as sv
+from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
 
 RRO_ONLY = f"{sv.RRO}."
 

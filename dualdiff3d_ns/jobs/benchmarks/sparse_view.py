@@ -3,15 +3,15 @@
 For every scene × number of training views × method × seed it trains through the real CLI (``ns-train METHOD`` or
 ``dualdiff3d-train PRESET``, run as ``python -m`` of their modules, so a GPU run takes gsplat's code path), with the
 same sparse split, seed and schedule for every method, evaluates the test views with ``ns-eval`` (PSNR, SSIM,
-LPIPS-alex: nerfstudio's own metric code) and appends one JSON line per run to ``--out``. ``benchmarks/report.py``
-turns the lines into ``docs/results.md``.
+LPIPS-alex: nerfstudio's own metric code) and appends one JSON line per run to ``--out``. ``dualdiff3d-report``
+(``report.py`` beside this file) turns the lines into ``docs/results.md``.
 
     # every LLFF scene under ../shared/data/llff, 3/6/9 views, the three methods, seed 0, the paper's 60k schedule
-    python benchmarks/sparse_view.py --out bench/sparse_view.jsonl
+    dualdiff3d-sparse-view --out bench/sparse_view.jsonl
     # GPU machine (10-minute commands): stop training cleanly after 7 minutes, bring everything back in one tar
-    python3 benchmarks/sparse_view.py --data-root .whl/data/llff --views 3 --deadline-minutes 7 \
+    python3 -m dualdiff3d_ns.jobs.benchmarks.sparse_view --data-root .whl/data/llff --views 3 --deadline-minutes 7 \
         --out bench/sparse_view.jsonl --bundle $OUT/sparse_view.tar
-    python benchmarks/sparse_view.py --ablation --out bench/ablation.jsonl   # the paper's 3-view PSF x CDW ablation
+    dualdiff3d-sparse-view --ablation --out bench/ablation.jsonl   # the paper's 3-view PSF x CDW ablation
 
 Resumable: a run whose line is already in ``--out`` (same settings) is skipped; a training that was interrupted
 (``--deadline-minutes``) continues from its last checkpoint (``--load-dir``), a finished training that was not
@@ -44,15 +44,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
-if __package__ in (None, ""):  # run as a file (python benchmarks/sparse_view.py): import as the benchmarks package
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    __package__ = "benchmarks"  # noqa: A001 - PEP 366, so the relative imports below work in both cases
+from dualdiff3d_ns.presets import PRESET_DIR, find_preset
 
-from dualdiff3d_ns.presets import PRESET_DIR, find_preset  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA_ROOT = REPO.parent / "shared" / "data" / "llff"
-DEFAULT_RUNS_DIR = REPO / "outputs" / "sparse_view"
+CODE_ROOT = Path(__file__).resolve().parents[3]
+"""The folder holding the ``dualdiff3d_ns`` package: the git checkout when the code runs from one (editable install,
+PYTHONPATH), site-packages after a plain install. The recorded commit is this folder's, when it is a checkout."""
+DEFAULT_DATA_ROOT = Path("..") / "shared" / "data" / "llff"
+"""LLFF scenes used when --data-root is not given and this folder exists (relative to the working directory: the
+checkout's root in the documented commands)."""
+DEFAULT_RUNS_DIR = Path("outputs") / "sparse_view"
+"""nerfstudio output dir of the runs, relative to the working directory (as ns-train's ``outputs/``)."""
 SCHEMA_VERSION = 1
 PAPER_VIEWS = (3, 6, 9)
 
@@ -413,7 +414,7 @@ def _git(repo: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=60)
 
 
-def git_commit(repo: Path = REPO) -> Tuple[str, Optional[bool]]:
+def git_commit(repo: Path = CODE_ROOT) -> Tuple[str, Optional[bool]]:
     """(commit hash, working tree has uncommitted changes to tracked files) or ("unknown", None) outside a checkout."""
     try:
         top = _git(repo, "rev-parse", "--show-toplevel")
@@ -484,7 +485,7 @@ class Settings:
     deadline: Optional[float] = None
     """time.time() after which no training starts or continues (interrupted runs resume next time)."""
     git_commit: Optional[str] = None
-    """Recorded commit; None: git rev-parse HEAD of this checkout ("unknown" outside one)."""
+    """Recorded commit; None: git rev-parse HEAD of the checkout the code runs from ("unknown" outside one)."""
     dry_run: bool = False
 
     @property
