@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
+from dualdiff3d_ns.jobs.benchmarks import schema
 
 pytestmark = pytest.mark.slow
 
@@ -50,7 +50,7 @@ def bench(tmp_path_factory, lpips_weights_dir):
 
 
 def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
-    records = sv.read_records(bench["results"])  # validates every line
+    records = schema.read_records(bench["results"])  # validates every line
     assert [(r["method"], r["status"]) for r in records] == [("dualdiff3d-plain", "ok"), ("dualdiff3d", "ok")], bench["stdout"][-3000:]
     plain, full = records
     for r in records:
@@ -60,7 +60,7 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
         assert r["git_commit"] == "unknown" or len(r["git_commit"]) == 40
         assert len(r["split"]["train"]) == 4 and not set(r["split"]["train"]) & set(r["split"]["test"])
     assert plain["split"] == full["split"]
-    shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(sv.RRO + ".")}  # noqa: E731
+    shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(schema.RRO + ".")}  # noqa: E731
     assert shared(plain) == shared(full)
     # The refinement round happened and was timed; plain 3DGS has none.
     assert full["refine_rounds"] == 1 and 0 < full["refine_s"] < full["wall_s"]
@@ -68,7 +68,7 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
 
 
 def test_per_run_images_are_small_pngs(bench):
-    plain, full = sv.read_records(bench["results"])
+    plain, full = schema.read_records(bench["results"])
     base = bench["results"].parent
     assert plain["images"]["cdw_mask"] is None
     for key in ("render", "gt", "cdw_mask", "pseudo_view"):
@@ -81,7 +81,7 @@ def test_per_run_images_are_small_pngs(bench):
 def test_finished_runs_are_skipped_when_run_again(bench):
     again = run(bench["cmd"], timeout=300)
     assert "2 already in" in again.stdout and "0 to do" in again.stdout
-    assert len(sv.read_records(bench["results"])) == 2
+    assert len(schema.read_records(bench["results"])) == 2
 
 
 def test_report_renders_table_and_grid_from_the_bundle(bench):
@@ -94,7 +94,7 @@ def test_report_renders_table_and_grid_from_the_bundle(bench):
     text = out.read_text()
     table = text.split("## Main table")[1].split("##")[0]
     assert "| 3DGS (ours) |" in table and "| DualDiff3D (ours) |" in table and "*16.34*" in table
-    plain, full = sv.read_records(bench["results"])
+    plain, full = schema.read_records(bench["results"])
     assert f"{full['metrics']['psnr']:.2f}" in table and f"{plain['metrics']['psnr']:.2f}" in table
     with Image.open(out.parent / "results" / "grid-sample.png") as grid:
         assert grid.width > 4 * 80

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import statistics
+import subprocess
+import sys
 import tarfile
 from pathlib import Path
 
@@ -14,21 +16,22 @@ import pytest
 from PIL import Image
 
 from dualdiff3d_ns.jobs.benchmarks import report
+from dualdiff3d_ns.jobs.benchmarks import schema
 from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
 
 
 def _record(scene, views, method, seed, psnr, wall=100.0, refine=None, images=None, **kw):
     record = {
-        "schema": sv.SCHEMA_VERSION, "run_id": f"{scene}-{views}v-{method}-s{seed}", "status": "ok", "scene": scene,
+        "schema": schema.SCHEMA_VERSION, "run_id": f"{scene}-{views}v-{method}-s{seed}", "status": "ok", "scene": scene,
         "views": views, "method": method, "label": sv.resolve_method(method).label, "seed": seed, "iterations": 1000,
         "schedule": {}, "overrides": {}, "config_hash": "0000aaaa", "git_commit": "c" * 40, "card": "NVIDIA H100",
         "finished_at": "2026-01-02T03:04:05+00:00", "split": {"train": [1, 4, 7], "test": [0, 8]},
         "metrics": {"psnr": psnr, "ssim": psnr / 40, "lpips": 1 - psnr / 40}, "wall_s": wall, "train_s": wall - 5,
         "step_ms": 1.0, "segments": 1, "peak_gpu_mb": 2048.0, "refine_s": refine, "refine_rounds": 15 if refine else None,
-        "rollbacks": 1 if refine else None, "images": images or {k: None for k in sv.IMAGE_KEYS},
+        "rollbacks": 1 if refine else None, "images": images or {k: None for k in schema.IMAGE_KEYS},
     }
     record.update(kw)
-    sv.validate_record(record)
+    schema.validate_record(record)
     return record
 
 
@@ -45,13 +48,13 @@ def test_cells_are_means_over_scenes_then_mean_and_std_over_seeds():
 def test_methods_are_compared_on_the_runs_they_all_finished():
     records = [_record("fern", 3, "dualdiff3d-plain", 0, 14.0), _record("flower", 3, "dualdiff3d-plain", 0, 20.0),
                _record("fern", 3, "dualdiff3d", 0, 16.0)]
-    cells = report.aggregate(records, sv.MAIN_METHODS, 3)
+    cells = report.aggregate(records, schema.MAIN_METHODS, 3)
     assert cells["dualdiff3d-plain"].mean["psnr"] == 14.0 and cells["dualdiff3d-plain"].scenes == ["fern"]
     assert report.aggregate(records, ["dualdiff3d-plain"], 3)["dualdiff3d-plain"].mean["psnr"] == 17.0
 
 
 def test_main_table_puts_the_papers_numbers_beside_ours_as_reported():
-    records = [_record("fern", 3, m, s, 14.0 + i + 0.5 * s) for i, m in enumerate(sv.MAIN_METHODS) for s in (0, 1)]
+    records = [_record("fern", 3, m, s, 14.0 + i + 0.5 * s) for i, m in enumerate(schema.MAIN_METHODS) for s in (0, 1)]
     table = report.main_table(records)
     rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines() if line.startswith("| ")}
     assert rows["DualDiff3D (ours)"].split(" | ")[1] == f"16.25 ± {statistics.stdev([16.0, 16.5]):.2f}"
@@ -75,11 +78,11 @@ def test_cost_table_shows_the_rro_overhead_over_plain_3dgs():
 def test_ablation_table_only_with_ablation_runs():
     main = [_record("fern", 3, "dualdiff3d", 0, 16.0)]
     assert report.ablation_table(main) is None
-    records = main + [_record("fern", 3, v.preset, 0, 15.0 + 0.1 * i) for i, v in enumerate(sv.ABLATION)]
+    records = main + [_record("fern", 3, v.preset, 0, 15.0 + 0.1 * i) for i, v in enumerate(schema.ABLATION)]
     table = report.ablation_table(records)
     d_ours = next(line for line in table.splitlines() if line.startswith("| (d) |"))
-    d_full = next(v for v in sv.ABLATION if v.variant == "d" and v.refiner == "dualdiff")
-    assert d_ours.split(" | ")[3] == f"{15.0 + 0.1 * sv.ABLATION.index(d_full):.2f}"
+    d_full = next(v for v in schema.ABLATION if v.variant == "d" and v.refiner == "dualdiff")
+    assert d_ours.split(" | ")[3] == f"{15.0 + 0.1 * schema.ABLATION.index(d_full):.2f}"
     assert "*16.34*" in table and "*15.21*" in table
 
 
@@ -96,14 +99,14 @@ def test_report_renders_table_plot_and_grids_from_results_or_a_bundle(tmp_path):
     for scene in ("fern", "flower"):
         gt = _png(images / f"{scene}-gt.png", (200, 10, 10))
         for views in (3, 6):
-            for i, method in enumerate(sv.MAIN_METHODS):
+            for i, method in enumerate(schema.MAIN_METHODS):
                 names = {"render": _png(images / f"{scene}-{views}-{method}.png", (10, 40 * i, 10)), "gt": gt,
                          "cdw_mask": None, "pseudo_view": None}
                 if method != "dualdiff3d-plain":
                     names["cdw_mask"] = _png(images / f"{scene}-{views}-{method}-m.png", (128, 128, 128))
                     names["pseudo_view"] = _png(images / f"{scene}-{views}-{method}-p.png", (0, 0, 200))
                 records.append(_record(scene, views, method, 0, 14.0 + i + views, images=names, cdw_step=900))
-    failed = {k: v for k, v in _record("fern", 9, "dualdiff3d", 0, 1.0).items() if k not in sv.OK_FIELDS}
+    failed = {k: v for k, v in _record("fern", 9, "dualdiff3d", 0, 1.0).items() if k not in schema.OK_FIELDS}
     results.write_text("\n".join(json.dumps(r) for r in records + [dict(failed, status="error", error="boom")]) + "\n")
 
     out = report.write_report(report.load_inputs([results]), tmp_path / "docs" / "results.md")
@@ -125,3 +128,11 @@ def test_report_renders_table_plot_and_grids_from_results_or_a_bundle(tmp_path):
     from_files = report.load_inputs([results])
     assert from_bundle.records == from_files.records and from_bundle.images.keys() == from_files.images.keys()
     assert report.main([str(bundle), "--out", str(tmp_path / "b" / "results.md")]) == 0
+
+
+def test_the_report_reads_records_without_importing_the_harness():
+    """report and sparse_view share schema.py; the report alone does not load the harness (no import cycle)."""
+    code = ("import sys, dualdiff3d_ns.jobs.benchmarks.report; "
+            "print('dualdiff3d_ns.jobs.benchmarks.sparse_view' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False"

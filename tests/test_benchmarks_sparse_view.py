@@ -11,15 +11,16 @@ import pytest
 import torch
 import tyro
 
+from dualdiff3d_ns.jobs.benchmarks import schema
 from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
 
-RRO_ONLY = f"{sv.RRO}."
+RRO_ONLY = f"{schema.RRO}."
 
 
 @pytest.fixture(scope="module")
 def configs():
     """Base configs of the main methods, built once (nerfstudio's import is the slow part)."""
-    return {name: sv.base_config(sv.resolve_method(name)) for name in sv.MAIN_METHODS}
+    return {name: sv.base_config(sv.resolve_method(name)) for name in schema.MAIN_METHODS}
 
 
 def _scene(root: Path, name: str) -> Path:
@@ -34,8 +35,8 @@ def _settings(tmp_path: Path, **kw) -> sv.Settings:
 
 
 def test_the_rro_methods_need_the_rro_loop(configs):
-    assert sv.has_field(configs["dualdiff3d"], sv.RRO), "dualdiff3d has no RRO loop in this build"
-    assert not sv.has_field(configs["dualdiff3d-plain"], sv.RRO)
+    assert sv.has_field(configs["dualdiff3d"], schema.RRO), "dualdiff3d has no RRO loop in this build"
+    assert not sv.has_field(configs["dualdiff3d-plain"], schema.RRO)
 
 
 def test_paper_schedule_is_the_methods_default(configs):
@@ -60,24 +61,24 @@ def test_a_shortened_schedule_keeps_the_papers_shape(configs):
     overrides = sv.Schedule(10000).overrides(configs["dualdiff3d"])
     assert overrides["optimizers.means.scheduler.max_steps"] == 5000  # the position lr has decayed when rounds start
     assert overrides["pipeline.model.stop_split_at"] == 5000
-    assert overrides[f"{sv.RRO}.refine_start"] == 5000
+    assert overrides[f"{schema.RRO}.refine_start"] == 5000
 
 
 def test_methods_share_split_seed_and_schedule(tmp_path, configs):
     scene = _scene(tmp_path, "fern")
     settings = _settings(tmp_path, schedule=sv.Schedule(2000))
     cache = dict(configs)
-    plans = {m: sv.plan_run(sv.Run(scene, 6, m, 3), settings, cache) for m in sv.MAIN_METHODS}
+    plans = {m: sv.plan_run(sv.Run(scene, 6, m, 3), settings, cache) for m in schema.MAIN_METHODS}
     shared = [{k: v for k, v in p.overrides.items() if not k.startswith(RRO_ONLY) and k not in p.method.overrides}
               for p in plans.values()]
     assert all(s == shared[0] for s in shared)
     assert shared[0][f"{sv.DATAPARSER}.split.num_train_views"] == 6 and shared[0]["machine.seed"] == 3
     # The RRO methods differ only in the refiner and the two reliability components.
     difix, dualdiff = plans["dualdiff3d-difix"].overrides, plans["dualdiff3d"].overrides
-    assert {k for k in difix if difix[k] != dualdiff.get(k)} == {f"{sv.RRO}.refiner_mode", f"{sv.RRO}.psf.enabled",
-                                                                  f"{sv.RRO}.cdw.enabled"}
-    assert (difix[f"{sv.RRO}.refiner_mode"], difix[f"{sv.RRO}.psf.enabled"], difix[f"{sv.RRO}.cdw.enabled"]) == ("difix", False, False)
-    assert dualdiff[f"{sv.RRO}.seed"] == 3
+    assert {k for k in difix if difix[k] != dualdiff.get(k)} == {f"{schema.RRO}.refiner_mode", f"{schema.RRO}.psf.enabled",
+                                                                  f"{schema.RRO}.cdw.enabled"}
+    assert (difix[f"{schema.RRO}.refiner_mode"], difix[f"{schema.RRO}.psf.enabled"], difix[f"{schema.RRO}.cdw.enabled"]) == ("difix", False, False)
+    assert dualdiff[f"{schema.RRO}.seed"] == 3
     assert len({p.config_hash for p in plans.values()}) == 3
 
 
@@ -128,31 +129,31 @@ def test_ablation_presets_are_the_papers_grid():
     from dualdiff3d_ns.method_configs import load_preset
 
     seen = set()
-    for variant in sv.ABLATION:
+    for variant in schema.ABLATION:
         config = load_preset(variant.preset)
-        rro = sv.get_field(config, sv.RRO)
+        rro = sv.get_field(config, schema.RRO)
         assert (rro.refiner_mode, rro.psf.enabled, rro.cdw.enabled) == (variant.refiner, variant.psf, variant.cdw)
-        assert sv.get_field(config, f"{sv.DATAPARSER}.split.num_train_views") == sv.ABLATION_VIEWS
+        assert sv.get_field(config, f"{sv.DATAPARSER}.split.num_train_views") == schema.ABLATION_VIEWS
         seen.add((variant.variant, variant.refiner))
     assert len(seen) == 8 and {v for v, _ in seen} == {"a", "b", "c", "d"}
 
 
 def test_flags_put_dataparser_fields_after_its_subcommand():
     top, dataparser = sv.flag_tokens({"machine.seed": 1, f"{sv.DATAPARSER}.split.num_train_views": 3,
-                                      f"{sv.RRO}.psf.enabled": False, f"{sv.RRO}.refine_stop": None})
-    assert top == ["--machine.seed", "1", f"--{sv.RRO}.psf.enabled", "False", f"--{sv.RRO}.refine_stop", "None"]
+                                      f"{schema.RRO}.psf.enabled": False, f"{schema.RRO}.refine_stop": None})
+    assert top == ["--machine.seed", "1", f"--{schema.RRO}.psf.enabled", "False", f"--{schema.RRO}.refine_stop", "None"]
     assert dataparser == ["--split.num_train_views", "3"]
 
 
 def test_common_overrides_apply_where_the_field_exists(tmp_path, configs):
     scene = _scene(tmp_path, "fern")
-    settings = _settings(tmp_path, common={f"{sv.RRO}.refine_batch_size": 2, "pipeline.model.num_random": 500})
+    settings = _settings(tmp_path, common={f"{schema.RRO}.refine_batch_size": 2, "pipeline.model.num_random": 500})
     cache = dict(configs)
     plain = sv.plan_run(sv.Run(scene, 3, "dualdiff3d-plain", 0), settings, cache)
     full = sv.plan_run(sv.Run(scene, 3, "dualdiff3d", 0), settings, cache)
-    assert f"{sv.RRO}.refine_batch_size" not in plain.overrides and full.overrides[f"{sv.RRO}.refine_batch_size"] == 2
+    assert f"{schema.RRO}.refine_batch_size" not in plain.overrides and full.overrides[f"{schema.RRO}.refine_batch_size"] == 2
     assert plain.overrides["pipeline.model.num_random"] == full.overrides["pipeline.model.num_random"] == 500
-    with pytest.raises(sv.BenchmarkError, match="pipeline.model.num_randon"):
+    with pytest.raises(schema.BenchmarkError, match="pipeline.model.num_randon"):
         sv.check_common_overrides({"pipeline.model.num_randon": 1}, configs)
 
 
@@ -164,38 +165,38 @@ def test_scenes_are_the_llff_folders_under_the_root_plus_given_ones(tmp_path):
     assert sv.find_scenes(root, [extra]) == [fern, flower, extra]
     assert sv.find_scenes(fern) == [fern]
     assert sv.find_scenes(root, names=["flower"]) == [flower]
-    with pytest.raises(sv.BenchmarkError, match="no LLFF scene"):
+    with pytest.raises(schema.BenchmarkError, match="no LLFF scene"):
         sv.find_scenes(root / "notes")
-    with pytest.raises(sv.BenchmarkError, match="not an LLFF scene"):
+    with pytest.raises(schema.BenchmarkError, match="not an LLFF scene"):
         sv.find_scenes(None, [root / "notes"])
 
 
 def _record(**kw):
     record = {
-        "schema": sv.SCHEMA_VERSION, "run_id": "fern-3v-dualdiff3d-s0", "status": "ok", "scene": "fern", "views": 3,
+        "schema": schema.SCHEMA_VERSION, "run_id": "fern-3v-dualdiff3d-s0", "status": "ok", "scene": "fern", "views": 3,
         "method": "dualdiff3d", "label": "DualDiff3D", "seed": 0, "iterations": 100, "schedule": {}, "overrides": {},
         "config_hash": "abcd1234", "git_commit": "unknown", "card": "cpu", "finished_at": "2026-01-01T00:00:00+00:00",
         "metrics": {"psnr": 15.0, "ssim": 0.5, "lpips": 0.4}, "split": {"train": [1, 2, 3], "test": [0]},
         "wall_s": 10.0, "train_s": None, "step_ms": None, "segments": 1, "peak_gpu_mb": None, "refine_s": None,
-        "refine_rounds": None, "rollbacks": None, "images": {k: None for k in sv.IMAGE_KEYS},
+        "refine_rounds": None, "rollbacks": None, "images": {k: None for k in schema.IMAGE_KEYS},
     }
     record.update(kw)
     return record
 
 
 def test_record_schema_names_the_bad_field(tmp_path):
-    sv.validate_record(_record())
-    sv.validate_record({k: v for k, v in _record(status="error").items() if k not in sv.OK_FIELDS})
-    with pytest.raises(sv.BenchmarkError, match="'wall_s'"):
-        sv.validate_record({k: v for k, v in _record().items() if k != "wall_s"})
-    with pytest.raises(sv.BenchmarkError, match="metrics.lpips"):
-        sv.validate_record(_record(metrics={"psnr": 1.0, "ssim": 0.1}))
-    with pytest.raises(sv.BenchmarkError, match="'views' is str"):
-        sv.validate_record(_record(views="3"))
+    schema.validate_record(_record())
+    schema.validate_record({k: v for k, v in _record(status="error").items() if k not in schema.OK_FIELDS})
+    with pytest.raises(schema.BenchmarkError, match="'wall_s'"):
+        schema.validate_record({k: v for k, v in _record().items() if k != "wall_s"})
+    with pytest.raises(schema.BenchmarkError, match="metrics.lpips"):
+        schema.validate_record(_record(metrics={"psnr": 1.0, "ssim": 0.1}))
+    with pytest.raises(schema.BenchmarkError, match="'views' is str"):
+        schema.validate_record(_record(views="3"))
     bad = tmp_path / "bad.jsonl"
     bad.write_text(json.dumps(_record()) + "\n{not json\n")
-    with pytest.raises(sv.BenchmarkError, match="bad.jsonl:2"):
-        sv.read_records(bad)
+    with pytest.raises(schema.BenchmarkError, match="bad.jsonl:2"):
+        schema.read_records(bad)
 
 
 def test_finished_runs_are_skipped(tmp_path, configs):
@@ -205,10 +206,10 @@ def test_finished_runs_are_skipped(tmp_path, configs):
     cache = dict(configs)
     done, failed = (sv.plan_run(sv.Run(scene, 3, "dualdiff3d-plain", seed), settings, cache) for seed in (0, 1))
     longer = sv.plan_run(done.run, _settings(tmp_path, schedule=sv.Schedule(200)), cache)
-    sv.append_record(settings.out, _record(run_id=done.run.run_id, config_hash=done.config_hash))
-    sv.append_record(settings.out, {k: v for k, v in _record(run_id=failed.run.run_id, config_hash=failed.config_hash,
-                                                              status="error").items() if k not in sv.OK_FIELDS})
-    records = sv.read_records(settings.out)
+    schema.append_record(settings.out, _record(run_id=done.run.run_id, config_hash=done.config_hash))
+    schema.append_record(settings.out, {k: v for k, v in _record(run_id=failed.run.run_id, config_hash=failed.config_hash,
+                                                              status="error").items() if k not in schema.OK_FIELDS})
+    records = schema.read_records(settings.out)
     assert [r["status"] for r in records] == ["ok", "error"]
     assert sv.pending([done, failed, longer], records) == [failed, longer]
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
-from .sparse_view import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
+from .schema import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
 PAPER_LLFF: Dict[str, Dict[int, Tuple[float, float, float]]] = {

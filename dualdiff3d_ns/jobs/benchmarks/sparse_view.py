@@ -46,6 +46,23 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from dualdiff3d_ns.presets import PRESET_DIR, find_preset
 
+from .report import summary_table
+from .schema import (
+    ABLATION,
+    ABLATION_VIEWS,
+    IMAGE_KEYS,
+    MAIN_METHODS,
+    METHODS,
+    METRIC_FIELDS,
+    PAPER_VIEWS,
+    RRO,
+    SCHEMA_VERSION,
+    BenchmarkError,
+    BenchmarkMethod,
+    append_record,
+    read_records,
+)
+
 CODE_ROOT = Path(__file__).resolve().parents[3]
 """The folder holding the ``dualdiff3d_ns`` package: the git checkout when the code runs from one (editable install,
 PYTHONPATH), site-packages after a plain install. The recorded commit is this folder's, when it is a checkout."""
@@ -54,71 +71,10 @@ DEFAULT_DATA_ROOT = Path("..") / "shared" / "data" / "llff"
 checkout's root in the documented commands)."""
 DEFAULT_RUNS_DIR = Path("outputs") / "sparse_view"
 """nerfstudio output dir of the runs, relative to the working directory (as ns-train's ``outputs/``)."""
-SCHEMA_VERSION = 1
-PAPER_VIEWS = (3, 6, 9)
 
-RRO = "pipeline.datamanager.rro"
-"""Where the RRO loop's config (dualdiff3d_ns.rro.config.RROConfig) sits in a method's TrainerConfig."""
 DATAPARSER = "pipeline.datamanager.dataparser"
 DATAPARSER_COMMAND = "llff-data"
 """The dataparser subcommand every run is given (the benchmark is LLFF); its fields follow it on the command line."""
-
-
-class BenchmarkError(ValueError):
-    """A benchmark setting, scene or result file is unusable; the message names it."""
-
-
-# ---------------------------------------------------------------------------------------------------------- methods
-@dataclass(frozen=True)
-class BenchmarkMethod:
-    """One compared method: a registered nerfstudio method or a preset (presets.find_preset), plus dotted overrides."""
-
-    base: str
-    """ns-train method name (dualdiff3d, dualdiff3d-plain, splatfacto, ...) or a preset name / .yaml path."""
-    label: str
-    """Name in tables and plots."""
-    overrides: Mapping[str, Any] = field(default_factory=dict)
-    """Dotted TrainerConfig fields set on top of the base (passed as ns-train flags)."""
-
-
-METHODS: Dict[str, BenchmarkMethod] = {
-    "dualdiff3d-plain": BenchmarkMethod("dualdiff3d-plain", "3DGS"),
-    # The paper's DIFIX3D row is its ablation (a) with the DIFIX refiner (identical numbers): the same RRO loop with
-    # the Difix-mode refiner, random poses instead of PSF and M = 1 instead of CDW.
-    "dualdiff3d-difix": BenchmarkMethod(
-        "dualdiff3d", "Difix-mode",
-        {f"{RRO}.refiner_mode": "difix", f"{RRO}.psf.enabled": False, f"{RRO}.cdw.enabled": False},
-    ),
-    "dualdiff3d": BenchmarkMethod("dualdiff3d", "DualDiff3D", {f"{RRO}.refiner_mode": "dualdiff"}),
-    "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
-}
-"""Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
-MAIN_METHODS = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d")
-"""The three columns of the paper's main table, in its order."""
-
-
-@dataclass(frozen=True)
-class AblationVariant:
-    """One cell of the paper's 3-view ablation (Table "Ablation results for key components")."""
-
-    variant: str
-    """The paper's row: (a) neither, (b) PSF, (c) CDW, (d) both."""
-    psf: bool
-    cdw: bool
-    refiner: str
-    """"dualdiff" or "difix" (the paper's two column groups)."""
-
-    @property
-    def preset(self) -> str:
-        return f"ablation-{self.refiner}-{'psf' if self.psf else 'nopsf'}-{'cdw' if self.cdw else 'nocdw'}"
-
-
-ABLATION: Tuple[AblationVariant, ...] = tuple(
-    AblationVariant(variant, psf, cdw, refiner)
-    for refiner in ("dualdiff", "difix")
-    for variant, psf, cdw in (("a", False, False), ("b", True, False), ("c", False, True), ("d", True, True))
-)
-ABLATION_VIEWS = 3
 
 
 def resolve_method(name: str) -> BenchmarkMethod:
@@ -310,103 +266,6 @@ def find_scenes(
     if not unique:
         raise BenchmarkError(f"no LLFF scene (folder with poses_bounds.npy) under {data_root} and no --scene given")
     return list(unique.values())
-
-
-# ---------------------------------------------------------------------------------------------------------- records
-RECORD_FIELDS: Dict[str, Tuple[type, ...]] = {
-    "schema": (int,),
-    "run_id": (str,),
-    "status": (str,),
-    "scene": (str,),
-    "views": (int,),
-    "method": (str,),
-    "label": (str,),
-    "seed": (int,),
-    "iterations": (int,),
-    "schedule": (dict,),
-    "overrides": (dict,),
-    "config_hash": (str,),
-    "git_commit": (str,),
-    "card": (str,),
-    "finished_at": (str,),
-}
-"""Fields of every JSON line (error lines too) and their types."""
-OK_FIELDS: Dict[str, Tuple[type, ...]] = {
-    "metrics": (dict,),
-    "split": (dict,),
-    "wall_s": (int, float),
-    "train_s": (int, float, type(None)),
-    "step_ms": (int, float, type(None)),
-    "segments": (int,),
-    "peak_gpu_mb": (int, float, type(None)),
-    "refine_s": (int, float, type(None)),
-    "refine_rounds": (int, type(None)),
-    "rollbacks": (int, type(None)),
-    "images": (dict,),
-}
-"""Further fields of a finished run."""
-METRIC_FIELDS = ("psnr", "ssim", "lpips")
-IMAGE_KEYS = ("render", "gt", "cdw_mask", "pseudo_view")
-
-
-def validate_record(record: Mapping[str, Any], where: str = "record") -> None:
-    """Raise BenchmarkError naming the first missing or mistyped field of a JSON line."""
-    fields = dict(RECORD_FIELDS)
-    if record.get("status") == "ok":
-        fields.update(OK_FIELDS)
-    for name, types in fields.items():
-        if name not in record:
-            raise BenchmarkError(f"{where}: missing field {name!r}")
-        value = record[name]
-        if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
-            expected = "/".join(t.__name__ for t in types)
-            raise BenchmarkError(f"{where}: field {name!r} is {type(value).__name__}, expected {expected}")
-    if record["schema"] != SCHEMA_VERSION:
-        raise BenchmarkError(f"{where}: schema {record['schema']}, this code reads {SCHEMA_VERSION}")
-    if record["status"] not in ("ok", "error"):
-        raise BenchmarkError(f"{where}: status must be 'ok' or 'error', got {record['status']!r}")
-    if record["status"] == "ok":
-        for name in METRIC_FIELDS:
-            value = record["metrics"].get(name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise BenchmarkError(f"{where}: metrics.{name} missing or not a number")
-        for key in IMAGE_KEYS:
-            if key not in record["images"]:
-                raise BenchmarkError(f"{where}: images.{key} missing (null when there is none)")
-        for split in ("train", "test"):
-            if not isinstance(record["split"].get(split), list):
-                raise BenchmarkError(f"{where}: split.{split} missing")
-
-
-def parse_records(text: str, where: str) -> List[Dict[str, Any]]:
-    """Every JSON line of ``text``, validated (clear error naming where:line)."""
-    records = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise BenchmarkError(f"{where}:{number}: not JSON ({err.msg})") from None
-        validate_record(record, where=f"{where}:{number}")
-        records.append(record)
-    return records
-
-
-def read_records(path: Path) -> List[Dict[str, Any]]:
-    """Every JSON line of a results file (none if it does not exist yet), validated."""
-    if not path.exists():
-        return []
-    return parse_records(path.read_text(encoding="utf-8"), str(path))
-
-
-def append_record(path: Path, record: Mapping[str, Any]) -> None:
-    validate_record(record, where="new record")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(record, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
 
 
 # ------------------------------------------------------------------------------------------------------ environment
@@ -1024,8 +883,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.bundle is not None and not args.dry_run:
         print(f"[sparse-view] bundle: {bundle(args.out, args.bundle)}", flush=True)
     if new:
-        from .report import summary_table
-
         print("\n" + summary_table(new))
     if out_of_time:
         print("[sparse-view] stopped at the deadline: run the same command again to continue", flush=True)
