@@ -77,6 +77,7 @@ DATAPARSER_COMMAND = "llff-data"
 """The dataparser subcommand every run is given (the benchmark is LLFF); its fields follow it on the command line."""
 
 
+# -------------------------------------------------------------------------------------------------------------- methods
 def resolve_method(name: str) -> BenchmarkMethod:
     """The benchmark method called `name`: an entry of METHODS, else a preset, else a registered nerfstudio method."""
     if name in METHODS:
