@@ -1,10 +1,10 @@
-"""The nerfstudio methods of this plugin, in one place, and the presets of ``configs/`` built on them.
+"""The nerfstudio methods of this plugin, in one place, and the presets built on them (``dualdiff3d_ns/configs/``).
 
 ``dualdiff3d``        3DGS + the RRO loop with the DualDiff refiner (paper §DualDiff3D).
 ``dualdiff3d-plain``  the same model, data and schedule with refinement off: the plain-3DGS baseline.
 
 Both are registered with nerfstudio through the ``nerfstudio.method_configs`` entry points in pyproject.toml, so
-``ns-train dualdiff3d --data SCENE`` works. A preset (``configs/*.yaml``: a base method plus dotted overrides, e.g.
+``ns-train dualdiff3d --data SCENE`` works. A preset (a ``.yaml`` file: a base method plus dotted overrides, e.g.
 per dataset / view count / ablation) is loaded with :func:`load_preset`, by ``dualdiff3d-train PRESET`` and by the
 benchmarks.
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, Dict, List, Union
+from typing import Any, Dict, Union
 
 import yaml
 
@@ -25,16 +25,13 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.config_fields import ConfigFieldError, set_field
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.model import DualDiff3DModelConfig
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, TOTAL_ITERATIONS
+from dualdiff3d_ns.presets import PresetError, preset_path
 from dualdiff3d_ns.rro.datamanager import RRODatamanagerConfig
 from dualdiff3d_ns.torch_utils import default_device
-
-PRESET_DIR = Path(__file__).resolve().parents[1] / "configs"
-"""The repository's top-level ``configs/`` (the package is installed editable from its checkout, see README);
-any other preset file is given by path."""
 
 
 
@@ -99,47 +96,14 @@ dualdiff3d_plain = MethodSpecification(
 
 
 # ---------------------------------------------------------------------- presets
-class PresetError(DualDiff3DError, ValueError):
-    """A preset file is missing or names a field the config does not have."""
-
-
-def list_presets() -> List[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
-
-
-def preset_path(name_or_path: Union[str, Path]) -> Path:
-    path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") and path.is_file():
-        return path
-    candidate = PRESET_DIR / f"{name_or_path}.yaml"
-    if candidate.is_file():
-        return candidate
-    raise PresetError(f"preset {str(name_or_path)!r} not found: give a .yaml path or one of {list_presets()}")
-
-
 def apply_overrides(config: Any, overrides: Dict[str, Any], source: str = "overrides") -> Any:
-    """Set dotted fields (``pipeline.model.num_random: 5000``) on a nested config dataclass, in place."""
+    """Set dotted fields (``pipeline.model.num_random: 5000``) on a nested config dataclass, in place; a missing field
+    or a value of the wrong kind is a PresetError naming `source` and the field (`config_fields.set_field`)."""
     for dotted, value in overrides.items():
-        *parents, leaf = dotted.split(".")
-        node = config
-        for part in parents:
-            if isinstance(node, dict) and part in node:  # e.g. optimizers.means.scheduler
-                node = node[part]
-                continue
-            if not hasattr(node, part):
-                raise PresetError(f"{source}: {dotted!r}: {type(node).__name__} has no field {part!r}")
-            node = getattr(node, part)
-        if isinstance(node, dict):
-            node[leaf] = value
-            continue
-        if not dataclasses.is_dataclass(node) or leaf not in {f.name for f in dataclasses.fields(node)}:
-            raise PresetError(f"{source}: {dotted!r}: {type(node).__name__} has no field {leaf!r}")
-        current = getattr(node, leaf)
-        if isinstance(current, Path) and isinstance(value, str):
-            value = Path(value)
-        elif isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)
-        setattr(node, leaf, value)
+        try:
+            set_field(config, dotted, value)
+        except ConfigFieldError as err:
+            raise PresetError(f"{source}: {err}") from None
     return config
 
 

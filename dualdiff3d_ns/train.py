@@ -1,4 +1,6 @@
-"""``dualdiff3d-train PRESET [ns-train flags...]``: train a preset of ``configs/`` with nerfstudio's own trainer.
+"""``dualdiff3d-train PRESET [ns-train flags...]``: train a preset with nerfstudio's own trainer.
+
+PRESET is the name of a shipped preset (``dualdiff3d_ns/configs/``) or the path of a .yaml file.
 
 The preset gives the defaults; every ns-train flag after it still applies (``--data``, ``--max-num-iterations``,
 ``--pipeline.model.*``, dataparser subcommands, ...). Training itself is ``nerfstudio.scripts.train.main``.
@@ -13,10 +15,11 @@ import tyro
 
 from nerfstudio.engine.trainer import TrainerConfig
 
+from dualdiff3d_ns.method_configs import load_preset
+from dualdiff3d_ns.presets import PresetError, list_presets
+
 
 def main(argv: Optional[List[str]] = None) -> int:
-    from dualdiff3d_ns.method_configs import PresetError, list_presets, load_preset
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0].startswith("-"):
         print("usage: dualdiff3d-train PRESET [ns-train flags...]  (PRESET: a name or a .yaml path)")

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from benchmarks import sparse_view as sv
+from dualdiff3d_ns.jobs.benchmarks import schema
 
 pytestmark = pytest.mark.slow
 
@@ -41,8 +41,8 @@ def bench(tmp_path_factory, lpips_weights_dir):
     root = tmp_path_factory.mktemp("bench")
     run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
          "--num-views", "16"], timeout=300)
-    cmd = [sys.executable, "benchmarks/sparse_view.py", "--data-root", str(root / "scenes"), "--views", "4",
-           "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
+    cmd = [sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
+           "--views", "4", "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
            "--validate-every", "10", *TINY, "--runs-dir", str(root / "runs"), "--out", str(root / "out" / "results.jsonl"),
            "--bundle", str(root / "out" / "bundle.tar")]
     first = run(cmd)
@@ -50,7 +50,7 @@ def bench(tmp_path_factory, lpips_weights_dir):
 
 
 def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
-    records = sv.read_records(bench["results"])  # validates every line
+    records = schema.read_records(bench["results"])  # validates every line
     assert [(r["method"], r["status"]) for r in records] == [("dualdiff3d-plain", "ok"), ("dualdiff3d", "ok")], bench["stdout"][-3000:]
     plain, full = records
     for r in records:
@@ -60,7 +60,7 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
         assert r["git_commit"] == "unknown" or len(r["git_commit"]) == 40
         assert len(r["split"]["train"]) == 4 and not set(r["split"]["train"]) & set(r["split"]["test"])
     assert plain["split"] == full["split"]
-    shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(sv.RRO + ".")}  # noqa: E731
+    shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(schema.RRO + ".")}  # noqa: E731
     assert shared(plain) == shared(full)
     # The refinement round happened and was timed; plain 3DGS has none.
     assert full["refine_rounds"] == 1 and 0 < full["refine_s"] < full["wall_s"]
@@ -68,7 +68,7 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
 
 
 def test_per_run_images_are_small_pngs(bench):
-    plain, full = sv.read_records(bench["results"])
+    plain, full = schema.read_records(bench["results"])
     base = bench["results"].parent
     assert plain["images"]["cdw_mask"] is None
     for key in ("render", "gt", "cdw_mask", "pseudo_view"):
@@ -81,7 +81,7 @@ def test_per_run_images_are_small_pngs(bench):
 def test_finished_runs_are_skipped_when_run_again(bench):
     again = run(bench["cmd"], timeout=300)
     assert "2 already in" in again.stdout and "0 to do" in again.stdout
-    assert len(sv.read_records(bench["results"])) == 2
+    assert len(schema.read_records(bench["results"])) == 2
 
 
 def test_report_renders_table_and_grid_from_the_bundle(bench):
@@ -90,11 +90,11 @@ def test_report_renders_table_and_grid_from_the_bundle(bench):
         names = tar.getnames()
     assert "results.jsonl" in names and sum(n.endswith(".png") for n in names) == 5
     out = bench["root"] / "docs" / "results.md"
-    run([sys.executable, "benchmarks/report.py", str(bundle), "--out", str(out)], timeout=300)
+    run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.report", str(bundle), "--out", str(out)], timeout=300)
     text = out.read_text()
     table = text.split("## Main table")[1].split("##")[0]
     assert "| 3DGS (ours) |" in table and "| DualDiff3D (ours) |" in table and "*16.34*" in table
-    plain, full = sv.read_records(bench["results"])
+    plain, full = schema.read_records(bench["results"])
     assert f"{full['metrics']['psnr']:.2f}" in table and f"{plain['metrics']['psnr']:.2f}" in table
     with Image.open(out.parent / "results" / "grid-sample.png") as grid:
         assert grid.width > 4 * 80

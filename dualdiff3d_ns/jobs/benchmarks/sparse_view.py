@@ -3,15 +3,15 @@
 For every scene × number of training views × method × seed it trains through the real CLI (``ns-train METHOD`` or
 ``dualdiff3d-train PRESET``, run as ``python -m`` of their modules, so a GPU run takes gsplat's code path), with the
 same sparse split, seed and schedule for every method, evaluates the test views with ``ns-eval`` (PSNR, SSIM,
-LPIPS-alex: nerfstudio's own metric code) and appends one JSON line per run to ``--out``. ``benchmarks/report.py``
-turns the lines into ``docs/results.md``.
+LPIPS-alex: nerfstudio's own metric code) and appends one JSON line per run to ``--out``. ``dualdiff3d-report``
+(``report.py`` beside this file) turns the lines into ``docs/results.md``.
 
     # every LLFF scene under ../shared/data/llff, 3/6/9 views, the three methods, seed 0, the paper's 60k schedule
-    python benchmarks/sparse_view.py --out bench/sparse_view.jsonl
+    dualdiff3d-sparse-view --out bench/sparse_view.jsonl
     # GPU machine (10-minute commands): stop training cleanly after 7 minutes, bring everything back in one tar
-    python3 benchmarks/sparse_view.py --data-root .whl/data/llff --views 3 --deadline-minutes 7 \
+    python3 -m dualdiff3d_ns.jobs.benchmarks.sparse_view --data-root .whl/data/llff --views 3 --deadline-minutes 7 \
         --out bench/sparse_view.jsonl --bundle $OUT/sparse_view.tar
-    python benchmarks/sparse_view.py --ablation --out bench/ablation.jsonl   # the paper's 3-view PSF x CDW ablation
+    dualdiff3d-sparse-view --ablation --out bench/ablation.jsonl   # the paper's 3-view PSF x CDW ablation
 
 Resumable: a run whose line is already in ``--out`` (same settings) is skipped; a training that was interrupted
 (``--deadline-minutes``) continues from its last checkpoint (``--load-dir``), a finished training that was not
@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import datetime
 import hashlib
 import io
@@ -44,102 +43,47 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
-if __package__ in (None, ""):  # run as a file (python benchmarks/sparse_view.py): import as the benchmarks package
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    __package__ = "benchmarks"  # noqa: A001 - PEP 366, so the relative imports below work in both cases
+from dualdiff3d_ns.config_fields import get_field, has_field
+from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
+from dualdiff3d_ns.presets import PRESET_DIR, find_preset
 
-REPO = Path(__file__).resolve().parents[1]
-CONFIGS_DIR = REPO / "configs"
-DEFAULT_DATA_ROOT = REPO.parent / "shared" / "data" / "llff"
-DEFAULT_RUNS_DIR = REPO / "outputs" / "sparse_view"
-SCHEMA_VERSION = 1
-PAPER_VIEWS = (3, 6, 9)
+from .report import summary_table
+from .schema import (
+    ABLATION,
+    ABLATION_VIEWS,
+    IMAGE_KEYS,
+    MAIN_METHODS,
+    METHODS,
+    METRIC_FIELDS,
+    PAPER_VIEWS,
+    RRO,
+    SCHEMA_VERSION,
+    BenchmarkError,
+    BenchmarkMethod,
+    append_record,
+    read_records,
+)
 
-RRO = "pipeline.datamanager.rro"
-"""Where the RRO loop's config (dualdiff3d_ns.rro.config.RROConfig) sits in a method's TrainerConfig."""
+CODE_ROOT = Path(__file__).resolve().parents[3]
+"""The folder holding the ``dualdiff3d_ns`` package: the git checkout when the code runs from one (editable install,
+PYTHONPATH), site-packages after a plain install. The recorded commit is this folder's, when it is a checkout."""
+DEFAULT_DATA_ROOT = Path("..") / "shared" / "data" / "llff"
+"""LLFF scenes used when --data-root is not given and this folder exists (relative to the working directory: the
+checkout's root in the documented commands)."""
+DEFAULT_RUNS_DIR = Path("outputs") / "sparse_view"
+"""nerfstudio output dir of the runs, relative to the working directory (as ns-train's ``outputs/``)."""
+
 DATAPARSER = "pipeline.datamanager.dataparser"
 DATAPARSER_COMMAND = "llff-data"
 """The dataparser subcommand every run is given (the benchmark is LLFF); its fields follow it on the command line."""
 
 
-class BenchmarkError(ValueError):
-    """A benchmark setting, scene or result file is unusable; the message names it."""
-
-
-# ---------------------------------------------------------------------------------------------------------- methods
-@dataclass(frozen=True)
-class BenchmarkMethod:
-    """One compared method: a registered nerfstudio method or a preset of configs/, plus dotted overrides."""
-
-    base: str
-    """ns-train method name (dualdiff3d, dualdiff3d-plain, splatfacto, ...) or a preset name / .yaml path."""
-    label: str
-    """Name in tables and plots."""
-    overrides: Mapping[str, Any] = field(default_factory=dict)
-    """Dotted TrainerConfig fields set on top of the base (passed as ns-train flags)."""
-
-
-METHODS: Dict[str, BenchmarkMethod] = {
-    "dualdiff3d-plain": BenchmarkMethod("dualdiff3d-plain", "3DGS"),
-    # The paper's DIFIX3D row is its ablation (a) with the DIFIX refiner (identical numbers): the same RRO loop with
-    # the Difix-mode refiner, random poses instead of PSF and M = 1 instead of CDW.
-    "dualdiff3d-difix": BenchmarkMethod(
-        "dualdiff3d", "Difix-mode",
-        {f"{RRO}.refiner_mode": "difix", f"{RRO}.psf.enabled": False, f"{RRO}.cdw.enabled": False},
-    ),
-    "dualdiff3d": BenchmarkMethod("dualdiff3d", "DualDiff3D", {f"{RRO}.refiner_mode": "dualdiff"}),
-    "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
-}
-"""Methods by benchmark name. Any other name is looked up as a preset of configs/ (e.g. the ablation presets)."""
-MAIN_METHODS = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d")
-"""The three columns of the paper's main table, in its order."""
-
-
-@dataclass(frozen=True)
-class AblationVariant:
-    """One cell of the paper's 3-view ablation (Table "Ablation results for key components")."""
-
-    variant: str
-    """The paper's row: (a) neither, (b) PSF, (c) CDW, (d) both."""
-    psf: bool
-    cdw: bool
-    refiner: str
-    """"dualdiff" or "difix" (the paper's two column groups)."""
-
-    @property
-    def preset(self) -> str:
-        return f"ablation-{self.refiner}-{'psf' if self.psf else 'nopsf'}-{'cdw' if self.cdw else 'nocdw'}"
-
-
-ABLATION: Tuple[AblationVariant, ...] = tuple(
-    AblationVariant(variant, psf, cdw, refiner)
-    for refiner in ("dualdiff", "difix")
-    for variant, psf, cdw in (("a", False, False), ("b", True, False), ("c", False, True), ("d", True, True))
-)
-ABLATION_VIEWS = 3
-
-
-def preset_file(name: str) -> Optional[Path]:
-    """The .yaml of a preset: a path, or a name in this checkout's configs/ (or the installed presets)."""
-    path = Path(name)
-    if path.suffix in (".yaml", ".yml"):
-        return path if path.is_file() else None
-    candidate = CONFIGS_DIR / f"{name}.yaml"
-    if candidate.is_file():
-        return candidate
-    try:
-        from dualdiff3d_ns.method_configs import PresetError, preset_path
-
-        return preset_path(name)
-    except (ImportError, PresetError):
-        return None
-
-
+# -------------------------------------------------------------------------------------------------------------- methods
 def resolve_method(name: str) -> BenchmarkMethod:
     """The benchmark method called `name`: an entry of METHODS, else a preset, else a registered nerfstudio method."""
     if name in METHODS:
         return METHODS[name]
-    if preset_file(name) is not None:
+    if find_preset(name) is not None:
         return BenchmarkMethod(name, name)
     return BenchmarkMethod(name, name)  # a registered method (splatfacto, ...): checked when its config is built
 
@@ -149,7 +93,7 @@ def base_config(method: BenchmarkMethod) -> Any:
     from dualdiff3d_ns import method_configs
     from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 
-    preset = preset_file(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
+    preset = find_preset(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
     if method.base in ("dualdiff3d", "dualdiff3d-plain"):
         config = method_configs.build_trainer_config(method.base)
     elif preset is not None:
@@ -160,7 +104,7 @@ def base_config(method: BenchmarkMethod) -> Any:
         if method.base not in all_methods:
             raise BenchmarkError(
                 f"method {method.base!r}: not a benchmark method ({', '.join(METHODS)}), not a preset of "
-                f"{CONFIGS_DIR} and not a registered nerfstudio method"
+                f"{PRESET_DIR} and not a registered nerfstudio method"
             )
         config = copy.deepcopy(all_methods[method.base])
     if not isinstance(config.pipeline.datamanager.dataparser, LLFFDataParserConfig):
@@ -171,7 +115,7 @@ def base_config(method: BenchmarkMethod) -> Any:
 
 def launcher(method: BenchmarkMethod) -> List[str]:
     """The console script (and its first argument) that trains the method."""
-    preset = preset_file(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
+    preset = find_preset(method.base) if method.base not in ("dualdiff3d", "dualdiff3d-plain") else None
     if preset is not None:
         return [*tool("dualdiff3d-train"), str(preset)]
     return [*tool("ns-train"), method.base]
@@ -189,27 +133,7 @@ def tool(name: str) -> List[str]:
 
 
 # ----------------------------------------------------------------------------------------------- dotted config fields
-_MISSING = object()
-
-
-def get_field(config: Any, dotted: str, default: Any = _MISSING) -> Any:
-    """The value of a dotted field (dataclass attributes and dict keys, e.g. optimizers.means.scheduler.max_steps)."""
-    node = config
-    for part in dotted.split("."):
-        if isinstance(node, dict) and part in node:
-            node = node[part]
-        elif dataclasses.is_dataclass(node) and part in {f.name for f in dataclasses.fields(node)}:
-            node = getattr(node, part)
-        else:
-            if default is not _MISSING:
-                return default
-            raise BenchmarkError(f"{dotted!r}: {type(node).__name__} has no field {part!r}")
-    return node
-
-
-def has_field(config: Any, dotted: str) -> bool:
-    absent = object()
-    return get_field(config, dotted, default=absent) is not absent
+# get_field / has_field: dualdiff3d_ns.config_fields (one walker for presets, make-triplets overrides and the harness).
 
 
 def flag_tokens(overrides: Mapping[str, Any]) -> Tuple[List[str], List[str]]:
@@ -228,9 +152,7 @@ def flag_tokens(overrides: Mapping[str, Any]) -> Tuple[List[str], List[str]]:
 
 
 # --------------------------------------------------------------------------------------------------------- schedule
-PAPER_ITERATIONS = 60_000
-PAPER_REFINE_EVERY = 2_000
-PAPER_VALIDATE_EVERY = 500
+# The paper's schedule: dualdiff3d_ns.paper (TOTAL_ITERATIONS, REFINE_EVERY, VALIDATE_EVERY).
 
 
 @dataclass(frozen=True)
@@ -239,7 +161,7 @@ class Schedule:
     refinement round every 2k and validation every 500). A shorter run keeps the paper's shape: half plain, the
     same number of rounds (15) and of validations per round (4)."""
 
-    iterations: int = PAPER_ITERATIONS
+    iterations: int = TOTAL_ITERATIONS
     """Total training iterations of every method (paper: 60k)."""
     plain_iterations: Optional[int] = None
     """Iterations before the first refinement round; also where the position learning rate has decayed and
@@ -255,9 +177,9 @@ class Schedule:
             raise BenchmarkError(f"--iters must be >= 1, got {n}")
         plain = self.plain_iterations if self.plain_iterations is not None else n // 2
         # Rounded up, so the rounds fit: (n - plain) / every rounds, the paper's 15 when not given.
-        paper_rounds = (PAPER_ITERATIONS - PAPER_ITERATIONS // 2) // PAPER_REFINE_EVERY
+        paper_rounds = (TOTAL_ITERATIONS - PLAIN_ITERATIONS) // REFINE_EVERY
         every = self.refine_every if self.refine_every is not None else max(1, math.ceil((n - plain) / paper_rounds))
-        per_round = PAPER_REFINE_EVERY // PAPER_VALIDATE_EVERY
+        per_round = REFINE_EVERY // VALIDATE_EVERY
         validate = self.validate_every if self.validate_every is not None else max(1, every // per_round)
         if not 0 <= plain <= n or every < 1 or validate < 1:
             raise BenchmarkError(
@@ -326,109 +248,12 @@ def find_scenes(
     return list(unique.values())
 
 
-# ---------------------------------------------------------------------------------------------------------- records
-RECORD_FIELDS: Dict[str, Tuple[type, ...]] = {
-    "schema": (int,),
-    "run_id": (str,),
-    "status": (str,),
-    "scene": (str,),
-    "views": (int,),
-    "method": (str,),
-    "label": (str,),
-    "seed": (int,),
-    "iterations": (int,),
-    "schedule": (dict,),
-    "overrides": (dict,),
-    "config_hash": (str,),
-    "git_commit": (str,),
-    "card": (str,),
-    "finished_at": (str,),
-}
-"""Fields of every JSON line (error lines too) and their types."""
-OK_FIELDS: Dict[str, Tuple[type, ...]] = {
-    "metrics": (dict,),
-    "split": (dict,),
-    "wall_s": (int, float),
-    "train_s": (int, float, type(None)),
-    "step_ms": (int, float, type(None)),
-    "segments": (int,),
-    "peak_gpu_mb": (int, float, type(None)),
-    "refine_s": (int, float, type(None)),
-    "refine_rounds": (int, type(None)),
-    "rollbacks": (int, type(None)),
-    "images": (dict,),
-}
-"""Further fields of a finished run."""
-METRIC_FIELDS = ("psnr", "ssim", "lpips")
-IMAGE_KEYS = ("render", "gt", "cdw_mask", "pseudo_view")
-
-
-def validate_record(record: Mapping[str, Any], where: str = "record") -> None:
-    """Raise BenchmarkError naming the first missing or mistyped field of a JSON line."""
-    fields = dict(RECORD_FIELDS)
-    if record.get("status") == "ok":
-        fields.update(OK_FIELDS)
-    for name, types in fields.items():
-        if name not in record:
-            raise BenchmarkError(f"{where}: missing field {name!r}")
-        value = record[name]
-        if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
-            expected = "/".join(t.__name__ for t in types)
-            raise BenchmarkError(f"{where}: field {name!r} is {type(value).__name__}, expected {expected}")
-    if record["schema"] != SCHEMA_VERSION:
-        raise BenchmarkError(f"{where}: schema {record['schema']}, this code reads {SCHEMA_VERSION}")
-    if record["status"] not in ("ok", "error"):
-        raise BenchmarkError(f"{where}: status must be 'ok' or 'error', got {record['status']!r}")
-    if record["status"] == "ok":
-        for name in METRIC_FIELDS:
-            value = record["metrics"].get(name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise BenchmarkError(f"{where}: metrics.{name} missing or not a number")
-        for key in IMAGE_KEYS:
-            if key not in record["images"]:
-                raise BenchmarkError(f"{where}: images.{key} missing (null when there is none)")
-        for split in ("train", "test"):
-            if not isinstance(record["split"].get(split), list):
-                raise BenchmarkError(f"{where}: split.{split} missing")
-
-
-def parse_records(text: str, where: str) -> List[Dict[str, Any]]:
-    """Every JSON line of ``text``, validated (clear error naming where:line)."""
-    records = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise BenchmarkError(f"{where}:{number}: not JSON ({err.msg})") from None
-        validate_record(record, where=f"{where}:{number}")
-        records.append(record)
-    return records
-
-
-def read_records(path: Path) -> List[Dict[str, Any]]:
-    """Every JSON line of a results file (none if it does not exist yet), validated."""
-    if not path.exists():
-        return []
-    return parse_records(path.read_text(encoding="utf-8"), str(path))
-
-
-def append_record(path: Path, record: Mapping[str, Any]) -> None:
-    validate_record(record, where="new record")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(record, sort_keys=True) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 # ------------------------------------------------------------------------------------------------------ environment
 def _git(repo: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=60)
 
 
-def git_commit(repo: Path = REPO) -> Tuple[str, Optional[bool]]:
+def git_commit(repo: Path = CODE_ROOT) -> Tuple[str, Optional[bool]]:
     """(commit hash, working tree has uncommitted changes to tracked files) or ("unknown", None) outside a checkout."""
     try:
         top = _git(repo, "rev-parse", "--show-toplevel")
@@ -499,7 +324,7 @@ class Settings:
     deadline: Optional[float] = None
     """time.time() after which no training starts or continues (interrupted runs resume next time)."""
     git_commit: Optional[str] = None
-    """Recorded commit; None: git rev-parse HEAD of this checkout ("unknown" outside one)."""
+    """Recorded commit; None: git rev-parse HEAD of the checkout the code runs from ("unknown" outside one)."""
     dry_run: bool = False
 
     @property
@@ -985,7 +810,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--seeds", type=int, nargs="+", default=[0])
     add("--ablation", action="store_true",
         help=f"the paper's ablation: {ABLATION_VIEWS} views, presets {ABLATION[0].preset} ... {ABLATION[-1].preset}")
-    add("--iters", type=int, default=PAPER_ITERATIONS, help="training iterations of every method (paper: 60000)")
+    add("--iters", type=int, default=TOTAL_ITERATIONS, help="training iterations of every method (paper: 60000)")
     add("--plain-iters", type=int, default=None, help="iterations before the first round (default iters/2)")
     add("--refine-every", type=int, default=None, help="iterations between rounds (default: 15 rounds, 2000 at 60k)")
     add("--validate-every", type=int, default=None, help="iterations between validations (default refine-every/4)")
@@ -1038,8 +863,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.bundle is not None and not args.dry_run:
         print(f"[sparse-view] bundle: {bundle(args.out, args.bundle)}", flush=True)
     if new:
-        from .report import summary_table
-
         print("\n" + summary_table(new))
     if out_of_time:
         print("[sparse-view] stopped at the deadline: run the same command again to continue", flush=True)
