@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 # Rooms, bottom to top; a module belongs to the first room whose prefix matches its dotted name.
 ROOMS: List[Tuple[str, Tuple[str, ...]]] = [
-    ("base", ("errors", "paper", "torch_utils", "config_fields", "geometry", "perceptual", "gaussian_optimizers")),
+    ("base", ("errors", "paper", "torch_utils", "config_fields", "geometry", "perceptual", "gaussian_optimizers",
+              "presets")),
     ("rasterize", ("rasterize",)),
     ("data", ("data",)),
     ("refiner", ("refiner",)),
@@ -181,6 +182,10 @@ def test_the_refiner_package_knows_nothing_of_nerfstudio():
     assert offenders == []
 
 
+# Exceptions used as control flow, not errors (never shown to a user).
+CONTROL_FLOW = {f"{PACKAGE}.jobs.benchmarks.sparse_view.Deadline"}
+
+
 def test_every_package_error_derives_from_the_one_root():
     import importlib
     import inspect
@@ -192,6 +197,6 @@ def test_every_package_error_derives_from_the_one_root():
         module = importlib.import_module(name)
         for attr, obj in vars(module).items():
             if (inspect.isclass(obj) and issubclass(obj, Exception) and obj.__module__ == name
-                    and not issubclass(obj, DualDiff3DError)):
+                    and not issubclass(obj, DualDiff3DError) and f"{name}.{attr}" not in CONTROL_FLOW):
                 bad.append(f"{name}.{attr}")
     assert bad == []
