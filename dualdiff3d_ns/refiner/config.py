@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from dualdiff3d_ns.errors import DualDiff3DError
-from dualdiff3d_ns.paper import REFINER_MODES, RefinerMode
+from dualdiff3d_ns.paper import NUM_REFINE_SAMPLES, REFINER_MODES, RefinerMode
 
 # diffusers `UNet2DConditionModel` config of sd-turbo (= SD 2.1 layout; `attention_head_dim` holds head counts).
 SD_TURBO_UNET_CONFIG: dict[str, Any] = {
@@ -164,7 +164,7 @@ class DualDiffConfig:
     """Forward-process noise added at t, in [0, 1]: 0 = Difix (the clean latent is x_t), 1 = full
     x_t = sqrt(abar_t) z + sqrt(1 - abar_t) eps. Makes the K samples differ beyond the VAE posterior sample
     (CDW's variance). Provisional: not yet measured with trained weights."""
-    num_samples: int = 3
+    num_samples: int = NUM_REFINE_SAMPLES
     """Default K: refinements per view (paper K = 3), run as one batch."""
     gamma: float = 1.0
     """Scale of the encoder activations fed to the VAE skip convs (Difix gamma = 1)."""

@@ -24,6 +24,7 @@ import torch
 import tyro
 
 from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.paper import NUM_REFINE_SAMPLES
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.torch_utils import default_device
 from ..loading import load_refiner
@@ -47,7 +48,7 @@ class RefinerEvalConfig:
     "default" = the package's shipped checkpoint. Each runs in the mode its checkpoint was trained in."""
     split: str = "eval"
     """Which triplets: "eval" (held out from training) or "train"."""
-    num_samples: int = 3
+    num_samples: int = NUM_REFINE_SAMPLES
     """K samples per view, averaged (the RRO loop's I_refine; paper K = 3)."""
     batch_size: int = 4
     """Views refined per call."""
