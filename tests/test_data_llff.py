@@ -303,7 +303,61 @@ def test_truncated_image(tmp_path):
 def test_an_image_of_another_size(tmp_path):
     scene = make_scene(tmp_path / "s")
     Image.fromarray(np.zeros((10, 16, 3), np.uint8)).save(scene / "images" / "img_005.png")
-    expect_error(scene, r"images/img_005.png: image is 16x10, expected 16x12 like img_000.png")
+    expect_error(scene, r"images/img_005.png: image is 16x10, expected 16x12 like 9 of the 10 images")
+
+
+def test_only_the_first_image_of_another_size_is_the_one_blamed(tmp_path):
+    scene = make_scene(tmp_path / "s")
+    Image.fromarray(np.zeros((10, 16, 3), np.uint8)).save(scene / "images" / "img_000.png")
+    expect_error(scene, r"images/img_000.png: image is 16x10, expected 16x12 like 9 of the 10 images")
+
+
+def test_a_truncated_image_is_named_at_set_up(tmp_path):
+    scene = make_scene(tmp_path / "s")
+    path = scene / "images" / "img_003.png"
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (12, 16, 3), dtype=np.uint8)).save(path)
+    path.write_bytes(path.read_bytes()[:-40])  # header intact, pixel data cut: only a full decode sees it
+    expect_error(scene, r"images/img_003.png: unreadable image")
+
+
+def test_16_bit_images_are_refused(tmp_path):
+    scene = make_scene(tmp_path / "s")
+    Image.fromarray(np.full((12, 16), 40000, np.uint16)).save(scene / "images" / "img_002.png")
+    expect_error(scene, r"images/img_002.png: 16-bit image")
+
+
+def test_transparent_pixels_are_refused_and_opaque_alpha_is_ignored(tmp_path):
+    scene = make_scene(tmp_path / "s")
+    rgba = np.full((12, 16, 4), 255, np.uint8)
+    Image.fromarray(rgba).save(scene / "images" / "img_004.png")
+    parse_tiny(scene)  # fully opaque: fine
+    rgba[0, 0, 3] = 0
+    Image.fromarray(rgba).save(scene / "images" / "img_004.png")
+    expect_error(scene, r"images/img_004.png: RGBA image with transparent pixels \(alpha down to 0\)")
+
+
+def test_grayscale_is_read_as_is_and_palette_images_through_an_rgb_copy(tmp_path):
+    scene = make_scene(tmp_path / "s")
+    Image.fromarray(np.full((12, 16), 90, np.uint8)).save(scene / "images" / "img_001.png")
+    assert parse_tiny(scene).image_filenames[0].parent == scene / "images"  # L: nerfstudio repeats it to RGB
+    Image.fromarray(np.full((12, 16, 3), 90, np.uint8)).convert("P", palette=Image.Palette.ADAPTIVE).save(scene / "images" / "img_006.png")
+    cache = tmp_path / "cache"
+    out = parse_tiny(scene, downscale_cache_dir=cache, split=SparseSplitConfig(train_views=[6]))
+    assert out.image_filenames[0].is_relative_to(cache)
+    with Image.open(out.image_filenames[0]) as image:
+        assert image.mode == "RGB" and image.getpixel((0, 0)) == (90, 90, 90)
+
+
+@pytest.mark.parametrize("rotation, problem", [(np.zeros((3, 3)), "not orthonormal"),
+                                               (np.diag([1.0, 1.0, -1.0]), "a reflection")])
+def test_a_pose_that_is_no_rotation_names_its_image(tmp_path, rotation, problem):
+    scene = make_scene(tmp_path / "s")
+    rows = np.load(scene / "poses_bounds.npy")
+    pose = rows[7, :15].reshape(3, 5)
+    pose[:, :3] = rotation
+    rows[7, :15] = pose.ravel()
+    np.save(scene / "poses_bounds.npy", rows)
+    expect_error(scene, rf"poses_bounds.npy: the pose of image 7 \(images/img_007.png\) has an invalid rotation: {problem}")
 
 
 def test_images_that_do_not_match_hwf(tmp_path):

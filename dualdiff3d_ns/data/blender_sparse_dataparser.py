@@ -24,7 +24,9 @@ from dualdiff3d_ns.data.sparse_split import (
     SparseSplitConfig,
     camera_extent,
     check_images_readable,
+    check_rotations,
     log_split,
+    refuse_rgb_copies,
     select_views,
     sparse_split_indices,
     sparse_split_record,
@@ -101,10 +103,13 @@ class BlenderSparse(Blender):
             camera_type=CameraType.PERSPECTIVE,
         )
         image_filenames = [f for p in parts for f in p.image_filenames]
+        check_rotations(cameras.camera_to_worlds, [f.name for f in image_filenames], "transforms_*.json")
         indices = sparse_split_indices(len(image_filenames), self.config.split)
         # Only the images some split uses are opened here; nerfstudio reads just the first of each file.
         used = sorted({i for s in SPLITS for i in indices[s]})
-        check_images_readable([image_filenames[i] for i in used], root=data)
+        used_paths = [image_filenames[i] for i in used]
+        infos = check_images_readable(used_paths, root=data, allow_alpha=True, source="blender-sparse")
+        refuse_rgb_copies(infos, used_paths, data, "blender-sparse")
 
         self._pool = DataparserOutputs(
             image_filenames=image_filenames,

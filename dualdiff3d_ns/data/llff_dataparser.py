@@ -33,7 +33,9 @@ from dualdiff3d_ns.data.sparse_split import (
     SparseDataparserOutputs,
     SparseSplitConfig,
     camera_extent,
+    check_image_sizes,
     check_images_readable,
+    check_rotations,
     fit_world_to_views,
     log_split,
     select_views,
@@ -162,14 +164,9 @@ class LLFF(DataParser):
             raise DataError(f"{image_dir.name}/: no images ({'/'.join(IMAGE_SUFFIXES)}) in {data}")
         poses_bounds = _load_poses_bounds(poses_path, len(names), image_dir.name)
 
-        sizes = check_images_readable([image_dir / n for n in names], root=data)
-        for name, size in zip(names, sizes):
-            if size != sizes[0]:
-                raise DataError(
-                    f"{image_dir.name}/{name}: image is {size[0]}x{size[1]}, expected {sizes[0][0]}x{sizes[0][1]} "
-                    f"like {names[0]}"
-                )
-        width, height = sizes[0]
+        # One full decode of every image (mode, bit depth, alpha); LLFF photos have no background for alpha.
+        infos = check_images_readable([image_dir / n for n in names], root=data, allow_alpha=False, source="llff-data")
+        width, height = check_image_sizes(names, [info.size for info in infos], image_dir.name)
         hwf = poses_bounds[:, :15].reshape(-1, 3, 5)[:, :, 4]  # per image: full-resolution H, W, focal (pixels)
         file_h, file_w = hwf[0, 0], hwf[0, 1]
         if abs(width / file_w - height / file_h) > 0.01 * width / file_w:
@@ -179,13 +176,19 @@ class LLFF(DataParser):
             )
         indices = sparse_split_indices(len(names), self.config.split)
 
-        # Only now that the whole scene is known to be usable: make the missing images_{d}/ from images/.
+        c2w = llff_to_opengl(poses_bounds[:, :15].reshape(-1, 3, 5)[:, :, :4])
+        check_rotations(torch.from_numpy(c2w), [f"{image_dir.name}/{n}" for n in names], POSES_FILE)
+
+        # Only now that the whole scene is known to be usable: make the missing images_{d}/ from images/, or an RGB
+        # copy of a folder holding images nerfstudio would misread (palette, 1-bit, LA, CMYK).
         factor = self.config.downscale_factor or self._folder_factor(image_dir)
-        if factor != self._folder_factor(image_dir):
+        to_convert = [n for n, info in zip(names, infos) if info.needs_rgb_copy]
+        if factor != self._folder_factor(image_dir) or to_convert:
+            if to_convert:
+                CONSOLE.log(f"[yellow]llff-data: {len(to_convert)} image(s) are not RGB (first: {image_dir.name}/"
+                            f"{to_convert[0]}, {infos[names.index(to_convert[0])].mode}): training reads an RGB copy")
             image_dir, names, (width, height) = self._downscaled_copy(
                 image_dir, names, factor // self._folder_factor(image_dir), (width, height), factor)
-
-        c2w = llff_to_opengl(poses_bounds[:, :15].reshape(-1, 3, 5)[:, :, :4])
         poses, transform, scale = fit_world_to_views(
             torch.from_numpy(c2w).float(),
             indices["train"],
@@ -229,18 +232,21 @@ class LLFF(DataParser):
         )
 
     def _downscaled_copy(self, source: Path, names: List[str], factor: int, size, target_factor: int):
-        """`source` (images/ or images_k/) downscaled by `factor` (Lanczos, PNG) into images_{target_factor}/, built
-        once and atomically in the cache directory."""
+        """`source` (images/ or images_k/) downscaled by `factor` (Lanczos; 1: only converted) into RGB PNGs in
+        images_{target_factor}/, built once and atomically in the cache directory, keyed by the source files' names,
+        sizes and modification times (an edited image makes a new copy)."""
         width, height = max(1, round(size[0] / factor)), max(1, round(size[1] / factor))
         cache_root = self.config.downscale_cache_dir or (
             Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dualdiff3d_ns" / "llff"
         )
-        key = hashlib.sha1(str(source.resolve()).encode()).hexdigest()[:12]
+        stamp = [str(source.resolve())] + [f"{n}:{(source / n).stat().st_size}:{(source / n).stat().st_mtime_ns}" for n in names]
+        key = hashlib.sha1("\n".join(stamp).encode()).hexdigest()[:12]
         target = cache_root / f"{source.parent.name}-{key}" / f"images_{target_factor}"
         out_names = [Path(n).stem + ".png" for n in names]
         if not (target.is_dir() and all((target / n).is_file() for n in out_names)):
+            what = f"downscaling {source.name}/ by {factor}" if factor != 1 else f"converting {source.name}/ to RGB"
             CONSOLE.log(
-                f"[yellow]llff-data: {source.parent / f'images_{target_factor}'} not found: downscaling {source.name}/ by {factor} "
+                f"[yellow]llff-data: {source.parent / f'images_{target_factor}'} not found or not RGB: {what} "
                 f"({size[0]}x{size[1]} -> {width}x{height}) into {target}"
             )
             target.parent.mkdir(parents=True, exist_ok=True)

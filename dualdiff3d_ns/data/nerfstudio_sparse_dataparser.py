@@ -26,9 +26,11 @@ from dualdiff3d_ns.data.sparse_split import (
     apply_world_fit,
     camera_extent,
     check_images_readable,
+    check_rotations,
     compose_world_fit,
     fit_world_to_views,
     log_split,
+    refuse_rgb_copies,
     select_views,
     sparse_split_indices,
     sparse_split_record,
@@ -107,10 +109,14 @@ class NerfstudioSparse(Nerfstudio):
         except (OSError, KeyError, ValueError, TypeError, AssertionError) as err:
             raise DataError(f"{path.name}: {type(err).__name__}: {err}") from None
         self.downscale_factor = parser.downscale_factor
+        check_rotations(full.cameras.camera_to_worlds, [Path(f).name for f in full.image_filenames], path.name)
 
         indices = sparse_split_indices(len(full.image_filenames), self.config.split)
         used = sorted({i for s in SPLITS for i in indices[s]})
-        check_images_readable([full.image_filenames[i] for i in used], root=path.parent)
+        used_paths = [full.image_filenames[i] for i in used]
+        # RGBA captures (masked objects) are nerfstudio-data's own case: splatfacto composites them on its background.
+        infos = check_images_readable(used_paths, root=path.parent, allow_alpha=True, source="nerfstudio-sparse")
+        refuse_rgb_copies(infos, used_paths, path.parent, "nerfstudio-sparse")
 
         poses, transform, scale = fit_world_to_views(
             full.cameras.camera_to_worlds,

@@ -37,6 +37,10 @@ __all__ = [
     "compose_world_fit",
     "camera_extent",
     "check_images_readable",
+    "check_image_sizes",
+    "refuse_rgb_copies",
+    "check_rotations",
+    "ImageInfo",
     "log_split",
     "val_is_held_out",
 ]
@@ -254,20 +258,131 @@ def camera_extent(camera_to_worlds: Tensor) -> float:
     return 1.1 * radius if radius > 1e-8 else 1.0
 
 
-def check_images_readable(paths: Sequence[Path], root: Optional[Path] = None) -> List[Tuple[int, int]]:
-    """Open every image header and verify its file (PIL verify: no full decode); return their (width, height).
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+DIRECT_MODES = ("RGB", "RGBA", "L")
+"""8-bit modes nerfstudio's loader (np.array of the PIL image) reads right. Any other (palette indices, 1-bit, LA,
+CMYK, ...) it would misread; they are usable once converted to RGB (llff-data keeps such a copy in its cache)."""
+ROTATION_TOLERANCE = 1e-2
+"""Largest |R^T R - I| entry and |det R - 1| a camera rotation may have (float32 poses are ~1e-6 off)."""
 
-    Raises DataError naming the first missing or unreadable file (relative to `root` when given).
+
+@dataclass
+class ImageInfo:
+    """What a full decode of one image found: its size and whether it needs an RGB copy."""
+
+    size: Tuple[int, int]
+    """(width, height) in pixels."""
+    mode: str
+    """PIL mode of the file ("RGB", "L", "P", ...)."""
+    needs_rgb_copy: bool = False
+    """True for modes not in DIRECT_MODES (after the alpha check): nerfstudio can read it only as an RGB copy."""
+
+
+def _png_bit_depth(path: Path) -> Optional[int]:
+    """Bit depth per channel from a PNG's IHDR (PIL reads 16-bit RGB PNGs as 8-bit "RGB"), None if not a PNG."""
+    with open(path, "rb") as file:
+        header = file.read(25)
+    if len(header) == 25 and header[:8] == PNG_SIGNATURE and header[12:16] == b"IHDR":
+        return header[24]
+    return None
+
+
+def check_images_readable(
+    paths: Sequence[Path], root: Optional[Path] = None, allow_alpha: bool = False, source: str = "images"
+) -> List[ImageInfo]:
+    """Decode every image fully, once, and apply the one rule of what training can use; return what each holds.
+
+    The rule (the same for every dataparser):
+    - missing, unreadable or truncated file: refused, the file named;
+    - more than 8 bits per channel (16-bit PNG, modes I;16, I, F): refused (nerfstudio keeps only the low byte);
+    - 8-bit RGB: used as is; 8-bit grayscale (L): used, nerfstudio repeats it to gray RGB (one logged note);
+    - an alpha channel (RGBA, LA, PA, or a palette's transparency) with any pixel not fully opaque: refused unless
+      `allow_alpha` (the dataparser composites alpha, e.g. blender-sparse on its alpha_color); fully opaque alpha
+      is ignored;
+    - palette, 1-bit, LA/PA, CMYK and other 8-bit modes: `needs_rgb_copy` is set; the caller either converts them
+      (llff-data: an RGB PNG copy in its cache, one logged note) or refuses them.
+    Raises DataError naming the first bad file (relative to `root` when given).
     """
-    sizes = []
+    infos = []
+    gray = []
     for path in paths:
         shown = path.relative_to(root) if root is not None and path.is_relative_to(root) else path
         if not path.is_file():
             raise DataError(f"{shown}: image file not found")
         try:
+            bit_depth = _png_bit_depth(path)
             with Image.open(path) as image:
-                sizes.append(image.size)
-                image.verify()
+                image.load()  # the full decode: a truncated JPEG/PNG fails here, not in nerfstudio's caching thread
+                mode, size = image.mode, image.size
+                alpha = None
+                if mode in ("RGBA", "LA", "PA"):
+                    alpha = image.getchannel("A")
+                elif mode == "P" and image.info.get("transparency") is not None:
+                    alpha = image.convert("RGBA").getchannel("A")
+                min_alpha = alpha.getextrema()[0] if alpha is not None else 255
         except Exception as err:  # PIL raises many types (UnidentifiedImageError, SyntaxError, OSError, ...)
-            raise DataError(f"{shown}: unreadable image ({type(err).__name__}: {err})") from None
-    return sizes
+            raise DataError(f"{shown}: unreadable image ({type(err).__name__}: {err}); re-export or remove it") from None
+        if (bit_depth is not None and bit_depth > 8) or mode.startswith("I") or mode == "F":
+            depth = f"{bit_depth}-bit" if bit_depth and bit_depth > 8 else f"mode {mode}"
+            raise DataError(f"{shown}: {depth} image; training reads 8 bits per channel: save it as 8-bit RGB")
+        if min_alpha < 255 and not allow_alpha:
+            raise DataError(
+                f"{shown}: {mode} image with transparent pixels (alpha down to {min_alpha}); {source} has no "
+                "background to composite them on: save it as RGB (flattened) or use a dataparser that handles alpha"
+            )
+        if mode == "L":
+            gray.append(shown)
+        infos.append(ImageInfo(size=size, mode=mode, needs_rgb_copy=mode not in DIRECT_MODES))
+    if gray:
+        CONSOLE.log(f"[yellow]{source}: {len(gray)} grayscale image(s) (first: {gray[0]}) are trained as gray RGB")
+    return infos
+
+
+def refuse_rgb_copies(infos: Sequence[ImageInfo], paths: Sequence[Path], root: Optional[Path], source: str) -> None:
+    """For dataparsers that read the files in place: DataError naming the first image that would need an RGB copy."""
+    for info, path in zip(infos, paths):
+        if info.needs_rgb_copy:
+            shown = path.relative_to(root) if root is not None and path.is_relative_to(root) else path
+            raise DataError(
+                f"{shown}: {info.mode} image; {source} reads 8-bit RGB, RGBA or grayscale files as they are: "
+                "save it as 8-bit RGB"
+            )
+
+
+def check_image_sizes(names: Sequence[str], sizes: Sequence[Tuple[int, int]], folder: str) -> Tuple[int, int]:
+    """The scene's one image size: the most common one; DataError naming the first image of another size (so an odd
+    first image is blamed, not the second)."""
+    counts: Dict[Tuple[int, int], int] = {}
+    for size in sizes:
+        counts[tuple(size)] = counts.get(tuple(size), 0) + 1
+    common = max(counts, key=lambda s: counts[s])  # ties: the size met first
+    for name, size in zip(names, sizes):
+        if tuple(size) != common:
+            raise DataError(
+                f"{folder}/{name}: image is {size[0]}x{size[1]}, expected {common[0]}x{common[1]} like "
+                f"{counts[common]} of the {len(sizes)} images: resize or remove it"
+            )
+    return common
+
+
+def check_rotations(camera_to_worlds: Tensor, names: Sequence[str], source: str) -> None:
+    """Every camera's rotation [N, 3, :3] is a rotation: finite, orthonormal and det = +1 within
+    ROTATION_TOLERANCE; DataError naming the first bad image index (and file) otherwise."""
+    rotations = torch.as_tensor(camera_to_worlds)[:, :3, :3].double()
+    eye = torch.eye(3, dtype=torch.float64)
+    for i, rotation in enumerate(rotations):
+        problem = None
+        if not torch.isfinite(rotation).all():
+            problem = "non-finite values"
+        else:
+            off = float((rotation.T @ rotation - eye).abs().max())
+            det = float(torch.linalg.det(rotation))
+            if off > ROTATION_TOLERANCE:
+                problem = f"not orthonormal (|R^T R - I| up to {off:.3g})"
+            elif abs(det - 1.0) > ROTATION_TOLERANCE:
+                problem = f"a reflection, not a rotation (det = {det:.3g})"
+        if problem is not None:
+            raise DataError(
+                f"{source}: the pose of image {i} ({names[i]}) has an invalid rotation: {problem}; "
+                "re-run the pose estimation (e.g. COLMAP) or drop the image"
+            )
