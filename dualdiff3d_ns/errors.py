@@ -3,10 +3,49 @@
 Every error this package raises on purpose derives from `DualDiff3DError`; each room defines its own subclasses
 where its configs and inputs are defined (`data.errors.DataError`, `refiner.config.RefinerConfigError`,
 `rro.config.RROConfigError`, ...), most also deriving from the builtin a caller would expect (ValueError,
-FileNotFoundError). Console scripts and `ns-train` runs of our methods print such an error as one line; anything
-else is a bug and keeps its traceback.
+FileNotFoundError). Console scripts and `ns-train` runs of our methods print such an error as one line
+(`report_error`, `one_line_errors`); anything else is a bug and keeps its traceback.
 """
+
+from __future__ import annotations
+
+import os
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Optional
+
+DEBUG_ENV = "DUALDIFF3D_DEBUG"
+"""Set to 1 to see the traceback of an error of ours instead of its one line."""
+EXIT_CODE = 2
+"""Exit status of a console script or ns-train run stopped by an error of ours (argparse's for a usage error)."""
 
 
 class DualDiff3DError(Exception):
     """Root of every dualdiff3d-ns error: the message names the file, field or value and what to do."""
+
+
+def debug_wanted() -> bool:
+    """Whether DUALDIFF3D_DEBUG asks for tracebacks."""
+    return os.environ.get(DEBUG_ENV, "").strip() not in ("", "0", "false", "no")
+
+
+def report_error(err: DualDiff3DError, prog: Optional[str] = None) -> int:
+    """Print `err` as `<prog>: error: <message>` on ONE line of stderr and return EXIT_CODE; with DUALDIFF3D_DEBUG
+    set, re-raise it instead (call from an `except` block). `prog` defaults to the running script's name."""
+    if debug_wanted():
+        raise err
+    prog = prog or Path(sys.argv[0]).name or "dualdiff3d"
+    message = " ".join(str(err).split()) or type(err).__name__
+    sys.stdout.flush()
+    print(f"{prog}: error: {message} ({DEBUG_ENV}=1 shows the traceback)", file=sys.stderr, flush=True)
+    return EXIT_CODE
+
+
+@contextmanager
+def one_line_errors(prog: Optional[str] = None) -> Iterator[None]:
+    """Within the block an error of ours ends the process with its one line and EXIT_CODE (see `report_error`)."""
+    try:
+        yield
+    except DualDiff3DError as err:
+        raise SystemExit(report_error(err, prog)) from None

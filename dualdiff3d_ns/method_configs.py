@@ -31,6 +31,7 @@ from dualdiff3d_ns.model import DualDiff3DModelConfig
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, TOTAL_ITERATIONS
 from dualdiff3d_ns.rro.datamanager import RRODatamanagerConfig
 from dualdiff3d_ns.torch_utils import default_device
+from dualdiff3d_ns.trainer import DualDiff3DTrainerConfig
 
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs"
 """The repository's top-level ``configs/`` (the package is installed editable from its checkout, see README);
@@ -66,7 +67,7 @@ def build_trainer_config(method_name: str) -> TrainerConfig:
     )
     if method_name == "dualdiff3d":
         datamanager = _rro_datamanager(datamanager)
-    return TrainerConfig(
+    return DualDiff3DTrainerConfig(
         method_name=method_name,
         steps_per_eval_image=500,
         steps_per_eval_batch=0,

@@ -11,11 +11,13 @@ from typing import List, Optional
 
 import tyro
 
-from nerfstudio.engine.trainer import TrainerConfig
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
+
+PROG = "dualdiff3d-train"
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    from dualdiff3d_ns.method_configs import PresetError, list_presets, load_preset
+    from dualdiff3d_ns.method_configs import list_presets, load_preset
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0].startswith("-"):
@@ -24,18 +26,18 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     try:
         default = load_preset(argv[0])
-    except PresetError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    config = tyro.cli(
-        tyro.conf.FlagConversionOff[TrainerConfig],  # type: ignore[valid-type]
-        default=default,
-        args=argv[1:],
-        prog=f"dualdiff3d-train {argv[0]}",
-    )
-    from nerfstudio.scripts.train import main as ns_train_main
+        config = tyro.cli(
+            # the preset's own config class (our TrainerConfig subclass), so its Trainer is the one built
+            tyro.conf.FlagConversionOff[type(default)],  # type: ignore[valid-type]
+            default=default,
+            args=argv[1:],
+            prog=f"dualdiff3d-train {argv[0]}",
+        )
+        from nerfstudio.scripts.train import main as ns_train_main
 
-    ns_train_main(config)
+        ns_train_main(config)  # errors of ours inside the Trainer end the process there, with the same one line
+    except DualDiff3DError as err:
+        return report_error(err, PROG)
     return 0
 
 

@@ -20,7 +20,7 @@ ROOMS: List[Tuple[str, Tuple[str, ...]]] = [
     ("refiner", ("refiner",)),
     ("model", ("model",)),
     ("rro", ("rro",)),
-    ("methods", ("method_configs", "train", "__init__")),
+    ("methods", ("method_configs", "train", "trainer", "__init__")),
     ("jobs", ("jobs",)),
 ]
 # What each room may import (besides itself). The refiner knows nothing of 3DGS, nerfstudio training or the loop;
