@@ -30,8 +30,30 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.rasterize import rasterization
+
+
+class ModelConfigError(DualDiff3DError, ValueError):
+    """A field of the model config (``pipeline.model.*``) is out of its range; the message names the flag."""
+
+
+# (field, test, what the value must be): checked at model set-up, before the first iteration (tyro builds the
+# config, so an error in __post_init__ would reach the user as tyro's traceback instead of one line).
+_RANGES = (
+    ("num_random", lambda v: v >= 1, "an integer >= 1 (number of random initial Gaussians)"),
+    ("init_opacity", lambda v: 0.0 < v < 1.0, "in (0, 1) (activated opacity)"),
+    ("drop_rate_max", lambda v: 0.0 <= v < 1.0, "in [0, 1) (0 = DropGaussian off)"),
+    ("drop_rate_ramp", lambda v: v >= 0, ">= 0 (iterations)"),
+    ("sh_degree", lambda v: 0 <= v <= 4, "in 0..4"),
+    ("sh_degree_interval", lambda v: v >= 1, ">= 1 (iterations)"),
+    ("refine_every", lambda v: v >= 1, ">= 1 (iterations)"),
+    ("reset_alpha_every", lambda v: v >= 1, ">= 1 (densification intervals)"),
+    ("ssim_lambda", lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+    ("num_downscales", lambda v: v >= 0, ">= 0"),
+    ("resolution_schedule", lambda v: v >= 1, ">= 1 (iterations)"),
+)
 
 
 @dataclass
@@ -55,6 +77,19 @@ class DualDiff3DModelConfig(SplatfactoModelConfig):
     drop_rate_ramp: int = 10000
     """Iterations over which the drop rate grows linearly from 0 to drop_rate_max (DropGaussian: r_t = γ·t/T, T=10k)."""
 
+    def check(self) -> None:
+        """ModelConfigError naming the first field out of its range (`_RANGES`) or a splatfacto option we refuse."""
+        for name, ok, expected in _RANGES:
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not ok(value):
+                flag = "--pipeline.model." + name.replace("_", "-")
+                raise ModelConfigError(f"pipeline.model.{name}={value!r}: must be {expected}; set {flag}")
+        if self.use_bilateral_grid:
+            raise ModelConfigError(
+                "pipeline.model.use_bilateral_grid=True is not supported by dualdiff3d (sparse views cannot "
+                "constrain it); leave --pipeline.model.use-bilateral-grid off"
+            )
+
 
 class DualDiff3DModel(SplatfactoModel):
     """Splatfacto's Gaussians with a device-agnostic renderer; see the module docstring."""
@@ -63,6 +98,7 @@ class DualDiff3DModel(SplatfactoModel):
 
     # ------------------------------------------------------------------ set-up
     def populate_modules(self) -> None:
+        self.config.check()  # before anything is built: a bad value is one clear line, not an sklearn traceback
         means, colors = self._initial_points()
         distances, _ = self.k_nearest_sklearn(means, 3)
         avg_dist = torch.from_numpy(distances).float().mean(dim=-1, keepdim=True).clamp_min(1e-7)
@@ -97,9 +133,6 @@ class DualDiff3DModel(SplatfactoModel):
             self.background_color = torch.tensor([0.1490, 0.1647, 0.2157])  # viser's background, for eval only
         else:
             self.background_color = get_color(self.config.background_color)
-        if self.config.use_bilateral_grid:
-            raise ValueError("use_bilateral_grid is not supported by dualdiff3d (sparse views cannot constrain it)")
-
         self.strategy = DefaultStrategy(
             prune_opa=self.config.cull_alpha_thresh,
             grow_grad2d=self.config.densify_grad_thresh,
