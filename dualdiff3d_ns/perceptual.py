@@ -21,7 +21,7 @@ from typing import Dict, Iterable, Literal, Optional, Tuple
 import numpy as np
 import torch
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 
 Backbone = Literal["alexnet", "vgg16"]
 
@@ -146,9 +146,8 @@ def main(argv: Optional[list] = None) -> int:
     try:
         for backbone in args.backbones:
             print(f"{backbone}: {ensure_backbone(backbone, args.weights_dir)}")
-    except MissingWeightsError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except DualDiff3DError as err:
+        return report_error(err, "dualdiff3d-seed-weights")
     return 0
 
 

@@ -25,6 +25,7 @@ import tyro
 from PIL import Image
 
 from dualdiff3d_ns.data.errors import DataError
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.rasterize import rasterization
 
 
@@ -299,8 +300,10 @@ def main() -> None:
     torch.set_num_threads(1)
     try:
         write_sample_scene(config)
-    except (DataError, OSError) as err:
-        print(f"dualdiff3d-sample: error: {err}", file=sys.stderr)
+    except DualDiff3DError as err:
+        sys.exit(report_error(err, "dualdiff3d-sample"))
+    except OSError as err:  # e.g. the target folder cannot be written
+        print(f"dualdiff3d-sample: error: {' '.join(str(err).split())}", file=sys.stderr)
         sys.exit(2)
 
 

@@ -13,12 +13,19 @@ import sys
 import warnings
 from pathlib import Path
 
+from ..errors import DualDiff3DError, report_error
 from .config import MODES
 from .loading import load_refiner
 
+PROG = "dualdiff3d-refine"
+
+
+class RefineArgumentError(DualDiff3DError, ValueError):
+    """A dualdiff3d-refine argument is unusable (e.g. --out would overwrite an input)."""
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dualdiff3d-refine", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--input", required=True, type=Path, help="rendered novel view (PNG/JPEG)")
     p.add_argument("--ref", type=Path, default=None, help="closest real view (needed in dualdiff mode)")
     p.add_argument("--out", required=True, type=Path, help="output image path")
@@ -47,6 +54,24 @@ def _read_image(path: Path, flag: str):
     return torch.from_numpy(array).permute(2, 0, 1)[None].contiguous()
 
 
+def _output_paths(out: Path, num_samples: int) -> list[Path]:
+    """Every file the run writes: --out and, for K > 1, its K samples."""
+    samples = [out.with_name(f"{out.stem}_k{k}{out.suffix}") for k in range(num_samples)] if num_samples > 1 else []
+    return [out] + samples
+
+
+def _check_no_overwrite(inputs: dict[str, Path | None], outputs: list[Path]) -> None:
+    """Refuse an output that is one of the inputs (same file after resolving links and relative parts)."""
+    for flag, source in inputs.items():
+        if source is None or not source.exists():
+            continue
+        for target in outputs:
+            if target.resolve() == source.resolve() or (target.exists() and target.samefile(source)):
+                raise RefineArgumentError(
+                    f"--out {target} is the {flag} file {source}: it would be overwritten; give another --out path"
+                )
+
+
 def _write_image(tensor, path: Path) -> None:
     import numpy as np
     from PIL import Image
@@ -63,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
 
         if args.num_samples < 1:
             raise ValueError(f"--num-samples must be >= 1, got {args.num_samples}")
+        _check_no_overwrite({"--input": args.input, "--ref": args.ref}, _output_paths(args.out, args.num_samples))
         rendered = _read_image(args.input, "--input")
         refs = _read_image(args.ref, "--ref") if args.ref is not None else None
         with warnings.catch_warnings():
@@ -75,11 +101,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.num_samples == 1:
             _write_image(refined[0], args.out)
         else:
-            for k, sample in enumerate(refined):
-                _write_image(sample, args.out.with_name(f"{args.out.stem}_k{k}{args.out.suffix}"))
+            for sample, path in zip(refined, _output_paths(args.out, args.num_samples)[1:]):
+                _write_image(sample, path)
             _write_image(refined.mean(dim=0), args.out)
-    except (FileNotFoundError, ValueError, RuntimeError) as err:
-        print(f"dualdiff3d-refine: error: {err}", file=sys.stderr)
+    except DualDiff3DError as err:
+        return report_error(err, PROG)
+    except (FileNotFoundError, ValueError, RuntimeError) as err:  # torch / PIL refusing the given files or device
+        print(f"{PROG}: error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")
     return 0
