@@ -23,7 +23,7 @@ from typing import Dict, List, Optional
 
 import tyro
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.make_triplets import TripletsConfig, make_triplets
 from dualdiff3d_ns.refiner.loading import DEFAULT_WEIGHTS_DIR
 from dualdiff3d_ns.refiner.train.trainer import RefinerTrainConfig, RefinerTrainer, TrainConfigError
@@ -86,8 +86,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         final = adapt_refiner(config)
     except DualDiff3DError as err:
-        print(f"dualdiff3d-adapt-refiner: error: {err}", file=sys.stderr)
-        return 2
+        return report_error(err, "dualdiff3d-adapt-refiner")
     print(f"dualdiff3d-adapt-refiner: adapted refiner in {final}; train with "
           f"--pipeline.datamanager.rro.refiner-weights {final}")
     return 0

@@ -28,7 +28,7 @@ from dualdiff3d_ns.data.blender_sparse_dataparser import BlenderSparseDataParser
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.data.sample_scene import SampleSceneConfig, write_sample_scene
 from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, val_is_held_out
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.geometry import closest_training_views
 from dualdiff3d_ns.method_configs import apply_overrides, build_trainer_config
 from dualdiff3d_ns.paper import TRIPLET_ITERATIONS, TRIPLET_VIEW_COUNTS
@@ -301,9 +301,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     config = tyro.cli(TripletsConfig, args=argv)
     try:
         path = merge_triplets(config.merge, config.out_dir, config.eval_scenes) if config.merge else make_triplets(config)
-    except DualDiff3DError as err:  # TripletsError, DataError / PresetError of dataparsers and overrides
-        print(f"dualdiff3d-make-triplets: error: {err}", file=sys.stderr)
-        return 2
+    except DualDiff3DError as err:
+        return report_error(err, "dualdiff3d-make-triplets")
     print(f"dualdiff3d-make-triplets: wrote {path}")
     return 0
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from .schema import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
@@ -453,9 +454,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     try:
         path = write_report(load_inputs(args.inputs), args.out)
-    except BenchmarkError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except DualDiff3DError as err:
+        return report_error(err, "dualdiff3d-report")
     print(f"wrote {path}")
     return 0
 

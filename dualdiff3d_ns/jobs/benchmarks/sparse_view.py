@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.config_fields import get_field, has_field
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
 from dualdiff3d_ns.presets import PRESET_DIR, find_preset
@@ -857,9 +858,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             dry_run=args.dry_run,
         )
         new, errors, out_of_time = run_matrix(matrix(scenes, views, methods, args.seeds), settings)
-    except BenchmarkError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except DualDiff3DError as err:
+        return report_error(err, "dualdiff3d-sparse-view")
     if args.bundle is not None and not args.dry_run:
         print(f"[sparse-view] bundle: {bundle(args.out, args.bundle)}", flush=True)
     if new:

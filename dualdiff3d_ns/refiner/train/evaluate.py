@@ -23,7 +23,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import torch
 import tyro
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.paper import NUM_REFINE_SAMPLES
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.torch_utils import default_device
@@ -199,9 +199,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     config = tyro.cli(RefinerEvalConfig, args=argv)
     try:
         results = evaluate(config)
-    except DualDiff3DError as err:  # config, triplets, weights
-        print(f"dualdiff3d-eval-refiner: error: {err}", file=sys.stderr)
-        return 2
+    except DualDiff3DError as err:
+        return report_error(err, "dualdiff3d-eval-refiner")
     print(markdown(results))
     return 0
 

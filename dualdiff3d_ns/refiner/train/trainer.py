@@ -22,7 +22,7 @@ import torch
 import torch.distributed as dist
 import tyro
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.paper import REFINER_TRAIN_STEPS, RefinerMode
 from dualdiff3d_ns.torch_utils import default_device
 from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
@@ -476,9 +476,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         trainer = RefinerTrainer(config)
         last = trainer.train()
-    except DualDiff3DError as err:  # config, triplets, weights (RefinerWeightsError, TinyAutoencoderWeightsError, ...)
-        print(f"dualdiff3d-train-refiner: error: {err}", file=sys.stderr)
-        return 2
+    except DualDiff3DError as err:
+        return report_error(err, "dualdiff3d-train-refiner")
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
