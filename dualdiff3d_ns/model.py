@@ -101,6 +101,9 @@ class DualDiff3DModel(SplatfactoModel):
     # ------------------------------------------------------------------ set-up
     def populate_modules(self) -> None:
         self.config.check()  # before anything is built: a bad value is one clear line, not an sklearn traceback
+        # LPIPS-alex (ns-eval's metric, the pseudo-views' η·LPIPS) needs its ImageNet backbone: fail here, at set-up,
+        # not at the first eval image or accepted pseudo-view (MissingWeightsError says what to provide).
+        ensure_backbone("alexnet")
         means, colors = self._initial_points()
         distances, _ = self.k_nearest_sklearn(means, 3)
         avg_dist = torch.from_numpy(distances).float().mean(dim=-1, keepdim=True).clamp_min(1e-7)

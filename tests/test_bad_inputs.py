@@ -145,6 +145,13 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
         [ns_train, "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *LLFF_TINY,
          "--split.num-train-views", "30"], ["split.num_train_views=30"], [scene], prog="ns-train")
 
+    # --- the LPIPS backbone: neither cached nor convertible (offline) -> stopped at model set-up, not at the first eval
+    scene = _copy(sample, root, "no-backbone")
+    cases["LPIPS backbone missing"] = Case(
+        [ns_train, "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *LLFF_TINY],
+        ["alexnet ImageNet weights for LPIPS are missing", "DUALDIFF3D_WEIGHTS_DIR"], [scene],
+        env={"TORCH_HOME": str(root / "empty-torch-home-train"), "DUALDIFF3D_WEIGHTS_DIR": ""}, prog="ns-train")
+
     # --- nothing overwritten: a failing start in an existing run folder keeps that run's config.yml
     good_run = out / "demo" / "dualdiff3d-plain" / "demo"
     good_run.mkdir(parents=True)
@@ -206,7 +213,7 @@ CASE_NAMES = [
     "RGBA with transparent pixels", "only the first image of another size", "degenerate (all-zero) rotation",
     "num_random 0 (ns-train dualdiff3d)", "too many training views", "failing start reusing --timestamp",
     "refine --out is --input", "refine --out is --input spelled another way", "refine --out is --ref",
-    "dualdiff3d-sample --num-views 1", "dualdiff3d-seed-weights from an empty folder",
+    "dualdiff3d-sample --num-views 1", "dualdiff3d-seed-weights from an empty folder", "LPIPS backbone missing",
 ]
 
 

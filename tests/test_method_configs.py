@@ -56,3 +56,13 @@ def test_unknown_fields_and_presets_give_clear_errors(tmp_path):
     bad.write_text("overrides: {}\n")
     with pytest.raises(PresetError, match="missing 'method'"):
         load_preset(bad)
+
+
+def test_an_override_of_the_wrong_kind_names_the_field():
+    config = build_trainer_config("dualdiff3d-plain")
+    with pytest.raises(PresetError, match=r"preset.yaml: 'max_num_iterations': expected a number.*'20x'"):
+        apply_overrides(config, {"max_num_iterations": "20x"}, source="preset.yaml")
+    with pytest.raises(PresetError, match=r"'pipeline.model.no_such_field'.*no field 'no_such_field'"):
+        apply_overrides(config, {"pipeline.model.no_such_field": 1}, source="preset.yaml")
+    apply_overrides(config, {"pipeline.model.init_opacity": 1, "data": "scene"})  # int for a float, str for a Path
+    assert config.pipeline.model.init_opacity == 1.0 and isinstance(config.pipeline.model.init_opacity, float)
