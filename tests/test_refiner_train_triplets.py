@@ -190,3 +190,6 @@ def test_explicit_training_views_must_be_non_test_images():
         sparse_split_indices(10, SparseSplitConfig(train_views=[8, 2]))
     with pytest.raises(DataError, match="train_views"):
         sparse_split_indices(10, SparseSplitConfig(train_views=[]))
+    assert sparse_split_indices(10, SparseSplitConfig(train_views=[2, 5], val_views=[3]))["val"] == [3]
+    with pytest.raises(DataError, match=r"val_views=\[5\].*bad: \[5\]"):  # a training view cannot validate
+        sparse_split_indices(10, SparseSplitConfig(train_views=[2, 5], val_views=[5]))

@@ -77,6 +77,15 @@ def _spaced(pool: Sequence[int], n: int) -> List[int]:
     return [int(pool[p]) for p in positions]
 
 
+def _explicit_views(name: str, views: Sequence[int], allowed: Sequence[int], what: str) -> List[int]:
+    """Sorted explicit split views (`split.train_views` / `split.val_views`), each required to be in `allowed`."""
+    chosen = sorted({int(i) for i in views})
+    bad = [i for i in chosen if i not in set(allowed)]
+    if not chosen or bad:
+        raise DataError(f"split.{name}={list(views)}: need at least one view, each {what}; bad: {bad}")
+    return chosen
+
+
 def sparse_split_indices(num_images: int, config: SparseSplitConfig) -> Dict[str, List[int]]:
     """Sorted image indices of each split, for a scene of `num_images` images in file order.
 
@@ -100,20 +109,13 @@ def sparse_split_indices(num_images: int, config: SparseSplitConfig) -> Dict[str
             f"available ({num_images} images, test = every {config.test_every}th)"
         )
     if config.train_views is not None:
-        train = sorted({int(i) for i in config.train_views})
-        bad = [i for i in train if i not in set(pool)]
-        if not train or bad:
-            raise DataError(f"split.train_views={list(config.train_views)}: need at least one view, each an image index "
-                            f"in [0, {num_images}) that is not a test view (every {config.test_every}th); bad: {bad}")
+        train = _explicit_views("train_views", config.train_views, pool,
+                                f"an image index in [0, {num_images}) that is not a test view (every {config.test_every}th)")
     else:
         train = _spaced(pool, config.num_train_views)
     held_out = [i for i in pool if i not in set(train)]
     if config.val_views is not None:
-        val = sorted({int(i) for i in config.val_views})
-        bad = [i for i in val if i not in set(held_out)]
-        if not val or bad:
-            raise DataError(f"split.val_views={list(config.val_views)}: need at least one view, each a non-test, "
-                            f"non-train image index; bad: {bad}")
+        val = _explicit_views("val_views", config.val_views, held_out, "a non-test, non-train image index")
         return {"train": sorted(train), "val": val, "test": test}
     val_pool = held_out if (config.validation == "held-out" and held_out) else train
     val = _spaced(val_pool, min(config.num_val_views, len(val_pool)))
