@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         import torch  # here, not at the top: `--help` answers without loading torch
 
         if args.num_samples < 1:
-            raise ValueError(f"--num-samples must be >= 1, got {args.num_samples}")
+            raise RefineArgumentError(f"--num-samples must be >= 1, got {args.num_samples}")
         _check_no_overwrite({"--input": args.input, "--ref": args.ref}, _output_paths(args.out, args.num_samples))
         rendered = _read_image(args.input, "--input")
         refs = _read_image(args.ref, "--ref") if args.ref is not None else None
