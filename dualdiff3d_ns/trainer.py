@@ -23,6 +23,7 @@ from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.errors import one_line_errors
+from dualdiff3d_ns.rro.datamanager import RRODatamanager
 
 CONFIG_FILE = "config.yml"
 
@@ -58,3 +59,11 @@ class DualDiff3DTrainer(Trainer):
     def train(self) -> None:
         with one_line_errors():
             super().train()
+
+    def _after_train(self) -> None:
+        # nerfstudio 1.1.5's Trainer.train ends with _after_train, which saves the final checkpoint and then runs the
+        # AFTER_TRAIN callbacks: the RRO final guard must run before that save, so it is called here.
+        datamanager = self.pipeline.datamanager
+        if isinstance(datamanager, RRODatamanager):
+            datamanager.finish_training(self.step, self.pipeline.model, self.optimizers)
+        super()._after_train()

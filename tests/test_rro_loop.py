@@ -243,3 +243,89 @@ def test_loop_state_round_trips_through_a_weights_only_checkpoint(tmp_path):
     assert [other.pseudo_view_index(s) for s in range(50)] == [loop.pseudo_view_index(s) for s in range(50)]
     assert state["loop"]["refiner"] == {"weights": None, "mode": "dualdiff"}
     assert not math.isnan(other.baseline_psnr)
+
+
+# ---------------------------------------------------------------------------------------------- the final guard
+class _NoiseRefiner:
+    """A refiner that returns uniform noise: every accepted pseudo-view teaches the scene garbage."""
+
+    def refine(self, rendered, refs, num_samples, generator=None):
+        return torch.rand((rendered.shape[0], num_samples, *rendered.shape[1:]), generator=generator)
+
+
+def _train(loop, model, optimizers, steps):
+    """A minimal training loop: the loop's callback, then one L1 step on a real view or on the pool's pseudo-view."""
+    from dualdiff3d_ns.geometry import make_cameras
+
+    model.optimizers = optimizers.optimizers  # what splatfacto's step callback sets (its strategy hooks read it)
+    for step in steps:
+        model.step = step
+        loop.before_iteration(step, model, optimizers)
+        index = loop.pseudo_view_index(step)
+        if index is None:
+            i = step % len(loop.train_views)
+            camera = loop.train_views.cameras[i : i + 1]
+            target = loop.train_views.images[i].float() / 255
+        else:
+            view = loop.pool.get(index)
+            camera = make_cameras(view["camera_to_world"][None], view["intrinsics"][None], torch.tensor([[W, H]]))
+            target = view["image"].float() / 255
+        loss = (model.get_outputs(camera)["rgb"] - target).abs().mean()
+        optimizers.zero_grad_all()
+        loss.backward()
+        optimizers.optimizer_step_all()
+
+
+def test_final_guard_keeps_the_plain_scene_when_a_noise_refiner_made_it_worse():
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    # Rollback effectively off (patience larger than the validations), every noise view accepted (CDW off), pseudo-
+    # views only: the scene drifts towards the noise; only the final guard stands between it and the result.
+    loop = _loop(model, cdw=False, refiner_factory=lambda device: _NoiseRefiner(), rollback_patience=100,
+                 real_view_ratio=0.2)
+    loop.before_iteration(0, model, optimizers)
+    plain = _params(model)
+    plain_psnr = loop.baseline_psnr
+    assert loop.best_psnr == plain_psnr and loop.best.rollback_state is loop.cache.rollback_state
+    _train(loop, model, optimizers, range(1, 80))
+    assert loop.rollbacks == 0 and loop.validation_psnr(model) < plain_psnr - 0.5  # the noise did its damage
+    guard = loop.finish(80, model, optimizers)
+    assert guard["kept"] == "best" and guard["best_psnr"] >= plain_psnr > guard["final_psnr"]
+    # Exactly a validated scene of the run (here the plain phase's end), and the optimizers follow it.
+    assert loop.validation_psnr(model) == pytest.approx(guard["best_psnr"], abs=1e-5)
+    if guard["best_step"] == 0:
+        assert all(torch.equal(plain[k], v.detach()) for k, v in model.gauss_params.items())
+    for name in plain:
+        assert optimizers.optimizers[name].param_groups[0]["params"][0] is model.gauss_params[name]
+    assert loop.summary()["final_guard"] == guard
+
+
+def test_final_guard_keeps_a_final_scene_that_validates_better():
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    loop = _loop(model, cdw=False, refiner_factory=lambda device: _EchoRefiner())
+    with torch.no_grad():
+        model.gauss_params["features_dc"].add_(0.5)  # a poor plain scene ...
+    loop.before_iteration(0, model, optimizers)
+    with torch.no_grad():
+        model.gauss_params["features_dc"].sub_(0.5)  # ... that the rounds repaired
+    final = _params(model)
+    guard = loop.finish(80, model, optimizers)
+    assert guard["kept"] == "final" and guard["final_psnr"] > guard["best_psnr"]
+    assert all(torch.equal(final[k], v.detach()) for k, v in model.gauss_params.items())
+
+
+def test_final_guard_off_or_without_rounds_does_nothing_and_survives_a_checkpoint(tmp_path):
+    model = _model()
+    optimizers = Optimizers(_optimizers(100), model.get_param_groups())
+    assert _loop(model, final_guard=False).finish(80, model, optimizers) is None
+    loop = _loop(model, cdw=False, refiner_factory=lambda device: _EchoRefiner())
+    assert loop.finish(0, model, optimizers) is None  # no round ran: nothing validated to compare with
+    loop.before_iteration(0, model, optimizers)
+    with torch.no_grad():
+        model.gauss_params["features_dc"].add_(1.0)
+    loop.before_iteration(10, model, optimizers)  # a worse validation: not the best
+    torch.save(loop.state_dict(), tmp_path / "loop.ckpt")
+    other = _loop(model, cdw=False, refiner_factory=lambda device: _EchoRefiner())
+    other.load_state_dict(torch.load(tmp_path / "loop.ckpt", weights_only=True))
+    assert other.best_psnr == loop.best_psnr and other.finish(20, model, optimizers)["kept"] == "best"

@@ -130,6 +130,10 @@ class RROConfig:
     """A validation improves when its PSNR beats the round's best by more than this (dB)."""
     rollback_storage: Literal["cpu", "device"] = "cpu"
     """Where the rollback_state copies live: cpu keeps GPU memory free for the refiner; device is faster."""
+    final_guard: bool = True
+    """After the last iteration, compare the validation PSNR of the final scene with the best validated scene of the
+    run (the plain phase's end or any later validation) and keep the better one, exactly (not in the paper). It
+    promises: final validation PSNR >= the plain phase's validation PSNR, on the validation views only."""
     checkpoint_rollback_state: bool = True
     """Write the current rollback_state into checkpoints, so a run resumed mid-round can still roll back."""
     seed: int = 0

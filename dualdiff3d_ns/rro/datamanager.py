@@ -192,6 +192,11 @@ class RRODatamanager(FullImageDatamanager):
         callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN], rro_after_train))
         return callbacks
 
+    def finish_training(self, step: int, model, optimizers) -> None:
+        """The loop's final guard (RROConfig.final_guard); the trainer calls it before its final checkpoint."""
+        if self.rro_loop is not None:
+            self.rro_loop.finish(step, model, optimizers)
+
     # ------------------------------------------------------------------ checkpoints
     def get_extra_state(self) -> Dict[str, Any]:
         """Saved as ``datamanager._extra_state`` in the pipeline state dict (plain tensors / lists / numbers)."""

@@ -110,6 +110,8 @@ class RROLoop:
         self.cdw = ConfidenceWeighting(config.cdw)
         self.cache = RollbackCache(storage_device="cpu" if config.rollback_storage == "cpu" else None)
         self.monitor = ValidationMonitor(config.rollback_patience, config.rollback_min_delta)
+        # The final guard's candidate: the best validated scene so far (often the same dict as the round cache).
+        self.best = RollbackCache(storage_device=self.cache.storage_device)
         self._refiner_factory = refiner_factory
         self._refiner: Optional[Refiner] = None  # built by the factory at the first round (GPU memory until then)
         self.schedule: Optional[RROSchedule] = None
@@ -123,6 +125,8 @@ class RROLoop:
         self.decisions: List[Dict[str, Any]] = []  # one record per candidate view
         self.validation_curve: List[Tuple[int, float]] = []
         self.baseline_psnr: Optional[float] = None  # PSNR of the cached scene of the current round
+        self.best_psnr: Optional[float] = None  # validation PSNR of self.best's scene
+        self.guard: Optional[Dict[str, Any]] = None  # what the final guard saw and kept (finish())
         ratio = Fraction(config.real_view_ratio).limit_denominator(1000)
         self._pseudo_share = 1 - ratio  # exact: p pseudo-views in every block of d iterations
         self._train_c2w = train_views.cameras.camera_to_worlds.detach().cpu()
@@ -229,7 +233,9 @@ class RROLoop:
         if verdict == "rollback":
             self._rollback(step, model, optimizers)  # the baseline becomes the cached scene's PSNR
         elif round_start:
-            self.baseline_psnr = value
+            self.baseline_psnr = value  # the round's cache (taken next) is the guard's candidate
+        else:
+            self._keep_if_best(step, value, model, optimizers)
 
     def _rollback(self, step: int, model, optimizers) -> None:
         state = self.cache.rollback_state
@@ -254,6 +260,48 @@ class RROLoop:
             f"pseudo-views; real views only until the next round"
         )
 
+    # ------------------------------------------------------------------ the final guard
+    def _keep_if_best(self, step: int, value: float, model, optimizers, cached: Optional[Dict[str, Any]] = None) -> None:
+        """Remember the scene validated at `step` if it beats every earlier one (`cached`: it is already copied)."""
+        if not self.config.final_guard or (self.best_psnr is not None and value <= self.best_psnr):
+            return
+        if cached is not None:
+            self.best.rollback_state = cached  # shared with the round cache: restores copy out, neither is mutated
+        else:
+            self.best.snapshot(model.gauss_params, optimizers, model.strategy_state, step, self.schedule.current_round(step))
+        self.best.rollback_state["baseline_psnr"] = value
+        self.best_psnr = value
+
+    @torch.no_grad()
+    def finish(self, step: int, model, optimizers) -> Optional[Dict[str, Any]]:
+        """The final guard (config.final_guard), after the last iteration and before the final checkpoint: validate
+        the final scene; if the best validated scene scored higher, restore it exactly. Returns what it did (also in
+        rro_summary.json as "final_guard"), None when it had nothing to compare (disabled or no round ran)."""
+        if not self.config.final_guard or self.best.rollback_state is None or self.schedule is None:
+            return None
+        self._device = model.device
+        value = self.validation_psnr(model)
+        best = self.best.rollback_state
+        keep_best = value < self.best_psnr
+        if keep_best:
+            self.cache.rollback_state = None  # the round cache may be the same dict; nothing may restore it later
+            self.best.restore(model.gauss_params, optimizers, model.strategy_state)
+        self.guard = {"step": int(step), "final_psnr": value, "best_psnr": self.best_psnr, "best_step": int(best["step"]),
+                      "kept": "best" if keep_best else "final", "views": self.validation_mode}
+        self._log({"event": "final_guard", **self.guard})
+        writer.put_scalar(name="RRO/final_guard_kept_best", scalar=float(keep_best), step=step)
+        if keep_best:
+            CONSOLE.print(
+                f"[bold yellow][RRO] final guard: the last scene validates at {value:.2f} dB, the one of step "
+                f"{best['step']} at {self.best_psnr:.2f} dB ({self.validation_mode} views) -> kept step {best['step']}'s"
+            )
+        else:
+            CONSOLE.print(
+                f"[bold][RRO] final guard: the last scene validates at {value:.2f} dB >= the best earlier "
+                f"{self.best_psnr:.2f} dB (step {best['step']}, {self.validation_mode} views) -> kept"
+            )
+        return self.guard
+
     # ------------------------------------------------------------------ one refinement round
     def _run_round(self, step: int, round_idx: int, model, optimizers) -> None:
         t0 = time.perf_counter()
@@ -261,6 +309,7 @@ class RROLoop:
             self.baseline_psnr = self.validation_psnr(model)
         self.cache.snapshot(model.gauss_params, optimizers, model.strategy_state, step, round_idx)
         self.cache.rollback_state["baseline_psnr"] = self.baseline_psnr
+        self._keep_if_best(step, self.baseline_psnr, model, optimizers, cached=self.cache.rollback_state)
         self.rounds_done.append(round_idx)
         status, accepted, decisions = "ok", 0, []
         try:
@@ -455,6 +504,7 @@ class RROLoop:
             "cdw_weights": dict(self.config.cdw.weights),
             "history": self.history,
             "validation_curve": self.validation_curve,
+            "final_guard": self.guard,
         }
 
     # ------------------------------------------------------------------ checkpointing (weights_only-loadable)
@@ -470,6 +520,9 @@ class RROLoop:
             "baseline_psnr": self.baseline_psnr,
             "monitor": self.monitor.state_dict(),
             "rollback_state": self.cache.state_dict() if self.config.checkpoint_rollback_state else None,
+            "best_state": self.best.state_dict() if self.config.checkpoint_rollback_state else None,
+            "best_psnr": self.best_psnr,
+            "final_guard": self.guard,
             "validation_views": self.validation_mode,
             # The refiner is referenced, never stored: scene checkpoints stay small and weights stay where they are.
             "refiner": {"weights": str(self.config.refiner_weights) if self.config.refiner_weights else None,
@@ -486,6 +539,10 @@ class RROLoop:
         self.baseline_psnr = state["baseline_psnr"]
         self.monitor.load_state_dict(state["monitor"])
         self.cache.load_state_dict(state["rollback_state"])
+        # Checkpoints written before the final guard existed have no best state: the guard starts from here.
+        self.best.load_state_dict(state.get("best_state"))
+        self.best_psnr = state.get("best_psnr") if self.best.has_state else None
+        self.guard = state.get("final_guard")
         if state["rollback_state"] is None and self.monitor.watching:
             CONSOLE.log("[yellow][RRO] the checkpoint has no rollback_state: this round can no longer roll back")
             self.monitor.stop()
