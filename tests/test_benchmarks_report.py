@@ -111,14 +111,15 @@ def test_report_renders_table_plot_and_grids_from_results_or_a_bundle(tmp_path):
 
     out = report.write_report(report.load_inputs([results]), tmp_path / "docs" / "results.md")
     text = out.read_text()
-    assert "## Main table" in text and "(paper, reported)" in text and "## Cost" in text
+    assert "## GPU (gsplat)" in text and "## CPU" not in text
+    assert "### Main table" in text and "(paper, reported)" in text and "### Cost" in text and "### Every row" in text
     assert "boom" in text  # the failed run is listed
-    for name in ("psnr_vs_views.png", "grid-fern.png", "grid-flower.png"):
+    for name in ("psnr_vs_views-gpu.png", "grid-gpu-fern.png", "grid-gpu-flower.png", "psnr-gpu.png"):
         assert f"results/{name}" in text
         with Image.open(out.parent / "results" / name) as image:
             assert image.width > 300 and image.height > 150
     # The grid shows the saved images: the ground-truth red of the test view is in it.
-    grid = np.asarray(Image.open(out.parent / "results" / "grid-fern.png").convert("RGB")).reshape(-1, 3)
+    grid = np.asarray(Image.open(out.parent / "results" / "grid-gpu-fern.png").convert("RGB")).reshape(-1, 3)
     assert ((grid[:, 0] == 200) & (grid[:, 1] == 10) & (grid[:, 2] == 10)).sum() > 50
 
     bundle = sv.bundle(results, tmp_path / "bundle.tar")
@@ -136,3 +137,31 @@ def test_the_report_reads_records_without_importing_the_harness():
             "print('dualdiff3d_ns.jobs.benchmarks.sparse_view' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_cpu_and_gpu_figures_get_their_own_sections_and_rows_name_their_validation_views(tmp_path):
+    guard = {"kept": "best", "final_psnr": 15.0, "best_psnr": 15.5, "best_step": 500}
+    records = [
+        _record("fern", 3, "dualdiff3d-plain", 0, 17.0, card="cpu", scale="cpu"),
+        _record("fern", 3, "dualdiff3d-plain", 1, 17.4, card="cpu", scale="cpu"),
+        _record("fern", 3, "dualdiff3d", 0, 16.5, card="cpu", scale="cpu", refine=20.0, validation_views="held-out",
+                final_guard=guard, accepted_views=30, rejected_views=15),
+        _record("fern", 3, "dualdiff3d", 1, 17.6, card="cpu", scale="cpu", refine=20.0, validation_views="held-out",
+                final_guard=dict(guard, kept="final"), accepted_views=28, rejected_views=17),
+        _record("fern", 3, "dualdiff3d-trainval", 0, 17.1, card="cpu", scale="cpu", refine=20.0,
+                validation_views="train", final_guard=guard, accepted_views=30, rejected_views=15),
+        _record("fern", 3, "dualdiff3d-plain", 0, 18.0),  # a GPU run of the same cell: kept apart, not replacing
+    ]
+    results = tmp_path / "r.jsonl"
+    results.write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    text = report.write_report(report.load_inputs([results]), tmp_path / "results.md").read_text()
+    cpu, gpu = text.split("## GPU (gsplat)")
+    assert "## CPU" in cpu and "18.00" not in cpu and "18.00" in gpu
+    every, against = cpu.split("### Against its own base")
+    rows = {line.split(" | ")[1]: line for line in every.splitlines() if line.startswith("| fern | ")}
+    assert "17.20 ± 0.20" in rows["3DGS"] and "none (real views only)" in rows["3DGS"] and "0/1" in rows["3DGS"]
+    assert "held-out" in rows["DualDiff3D"] and "best, final" in rows["DualDiff3D"] and "30 / 15 + 28 / 17" in rows["DualDiff3D"]
+    assert "| train |" in rows["DualDiff3D (val: train)"]
+    base = next(line for line in against.splitlines() if line.startswith("| fern | DualDiff3D | 3DGS"))
+    # seed 0: 16.5 - 17.0 = -0.5, seed 1: 17.6 - 17.4 = +0.2 -> mean -0.15 ± 0.35, below on one seed
+    assert "-0.15 ± 0.35" in base and "1 of 2 seeds" in base

@@ -226,3 +226,36 @@ def test_harness_and_report_are_console_scripts_run_from_anywhere(tmp_path):
     for script, usage in (("dualdiff3d-sparse-view", "--data-root"), ("dualdiff3d-report", "inputs")):
         out = run_cli([str(BIN / script), "--help"], timeout=120, cwd=tmp_path).stdout
         assert out.startswith(f"usage: {script}") and usage in out
+
+
+def test_cpu_scale_plans_the_issue_table_with_two_seeds_for_plain_and_dualdiff3d(tmp_path, capsys):
+    """--scale cpu: fern and flower, 3 views, the six rows, 2 seeds where the table averages, the torch rasterizer at
+    126x94, the paper's schedule shape at 1k iterations; an explicit flag still wins over the scale."""
+    root = tmp_path / "llff"
+    for name in ("fern", "flower", "trex"):
+        _scene(root, name)
+    out = tmp_path / "cpu.jsonl"
+    assert sv.main(["--scale", "cpu", "--data-root", str(root), "--out", str(out), "--runs-dir", str(tmp_path / "runs"),
+                    "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    planned = [line.split()[2] for line in text.splitlines() if line.startswith("[sparse-view] ") and "/16 " in line]
+    expected = {f"{scene}-3v-{m}-s{seed}" for scene in ("fern", "flower") for m in sv.CPU_TABLE
+                for seed in ((0, 1) if m in ("dualdiff3d-plain", "dualdiff3d") else (0,))}
+    assert set(planned) == expected and len(planned) == 16
+    assert "'iterations': 1000, 'plain_iterations': 500" in text and "'rounds': 15" in text
+    command = text.split("fern-3v-dropgaussian-s0")[1].split("\n")[1]  # the line after the run's name
+    for flag in ("--pipeline.model.rasterizer_backend torch", "--pipeline.model.drop_rate_ramp 1000",
+                 "configs/dropgaussian.yaml", "--downscale_factor 32"):
+        assert flag in command
+    assert sv.main(["--scale", "cpu", "--data-root", str(root), "--out", str(out), "--scene-names", "trex",
+                    "--seeds", "3", "--iters", "200", "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "6 runs" in text and "trex-3v-dualdiff3d-s3" in text and "'iterations': 200" in text
+
+
+def test_parallel_runs_get_one_share_of_the_cores_each(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(sv.os, "cpu_count", lambda: 8)
+    assert sv.child_env(jobs=2)["OMP_NUM_THREADS"] == "4" and "OMP_NUM_THREADS" not in sv.child_env(jobs=1)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert sv.child_env(jobs=2)["OMP_NUM_THREADS"] == "3"  # the user's setting wins

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
-from .schema import ABLATION, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
+from .schema import ABLATION, BASE_OF, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
 PAPER_LLFF: Dict[str, Dict[int, Tuple[float, float, float]]] = {
@@ -100,8 +100,17 @@ def latest_ok(records: Iterable[Mapping[str, Any]]) -> List[Dict[str, Any]]:
     chosen: Dict[Tuple, Dict[str, Any]] = {}
     for r in records:
         if r["status"] == "ok":
-            chosen[(r["scene"], r["views"], r["method"], r["seed"])] = dict(r)
+            chosen[(machine_kind(r), r.get("scale", "paper"), r["scene"], r["views"], r["method"], r["seed"])] = dict(r)
     return list(chosen.values())
+
+
+def machine_kind(record: Mapping[str, Any]) -> str:
+    """ "CPU" or "GPU": the report never puts figures of the two in one column."""
+    return "CPU" if record.get("card") == "cpu" else "GPU"
+
+
+VALIDATION_LABELS = {"held-out": "held-out real views (not train, not test)", "train": "the 3 training views",
+                     "leave-one-out": "a withheld training view"}
 
 
 # ------------------------------------------------------------------------------------------------------ statistics
@@ -267,6 +276,71 @@ def cost_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
     )
 
 
+def _spread(values: Sequence[float], digits: int) -> str:
+    """mean ± half the range (over seeds), or the single value."""
+    if not values:
+        return "–"
+    mean = statistics.fmean(values)
+    if len(values) == 1:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {(max(values) - min(values)) / 2:.{digits}f}"
+
+
+def _validation_of(rows: Sequence[Mapping[str, Any]]) -> str:
+    kinds = sorted({r.get("validation_views") for r in rows if r.get("validation_views")})
+    return ", ".join(kinds) if kinds else "none (real views only)"
+
+
+def rows_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str:
+    """Every method on every scene: metrics (mean ± half-range over seeds), validation views and cost."""
+    lines = ["| Scene | Method | Validation views | Seeds | PSNR↑ | SSIM↑ | LPIPS↓ | Wall (mean) | In rounds | "
+             "Accepted / rejected views | Rollbacks | Final guard kept |", "|" + "---|" * 12]
+    for scene in sorted({r["scene"] for r in records}):
+        for m in methods:
+            rows = sorted((r for r in records if r["scene"] == scene and r["method"] == m), key=lambda r: r["seed"])
+            if not rows:
+                continue
+            metric = lambda k: [r["metrics"][k] for r in rows]  # noqa: E731
+            rro = [r for r in rows if r.get("refine_rounds") is not None]
+            guards = [r["final_guard"]["kept"] for r in rro if r.get("final_guard")]
+            lines.append("| " + " | ".join([
+                scene, label_of(m, records), _validation_of(rows), "/".join(str(r["seed"]) for r in rows),
+                _spread(metric("psnr"), 2), _spread(metric("ssim"), 3), _spread(metric("lpips"), 3),
+                _minutes(_mean([r["wall_s"] for r in rows])),
+                _minutes(_mean([r.get("refine_s") for r in rro])) if rro else "–",
+                " + ".join(f"{r.get('accepted_views')} / {r.get('rejected_views')}" for r in rro) if rro else "–",
+                " + ".join(str(r.get("rollbacks")) for r in rro) if rro else "–",
+                ", ".join(guards) if guards else "–",
+            ]) + " |")
+    return "\n".join(lines) + (
+        "\n\n- ± is half the range over the seeds listed. Validation views: the real views the RRO loop's rollback "
+        "and final guard validate on (" + "; ".join(f"{k}: {v}" for k, v in VALIDATION_LABELS.items()) + "); the "
+        "rows without RRO see only the training views. Final guard kept: final = the last scene, best = an earlier, "
+        "better-validating scene (RROConfig.final_guard); one entry per seed.")
+
+
+def base_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
+    """Every RRO row against its own base on the same scene and seed: the "never below its base" check."""
+    lines = ["| Scene | Method | Base | Seeds | Δ PSNR | Δ SSIM | Δ LPIPS | Below its base? |", "|" + "---|" * 8]
+    found = False
+    for scene in sorted({r["scene"] for r in records}):
+        for m, base in BASE_OF.items():
+            pairs = [(r, b) for r in records for b in records
+                     if r["scene"] == b["scene"] == scene and r["method"] == m and b["method"] == base
+                     and r["seed"] == b["seed"] and r["views"] == b["views"]]
+            if not pairs:
+                continue
+            found = True
+            delta = lambda k: [r["metrics"][k] - b["metrics"][k] for r, b in pairs]  # noqa: E731
+            below = [d < 0 for d in delta("psnr")]
+            lines.append("| " + " | ".join([
+                scene, label_of(m, records), label_of(base, records), "/".join(str(r["seed"]) for r, _ in pairs),
+                _spread(delta("psnr"), 2), _spread(delta("ssim"), 3), _spread(delta("lpips"), 3),
+                f"{sum(below)} of {len(below)} seeds" if any(below) else "no",
+            ]) + " |")
+    return "\n".join(lines) + "\n\n- Δ = method − base on the test views (same scene, seed, schedule)." if found else None
+
+
 def ablation_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
     by_preset = {v.preset: v for v in ABLATION}
     rows = [r for r in records if r["method"] in by_preset]
@@ -400,45 +474,107 @@ def image_grid(inputs: Inputs, records: Sequence[Mapping[str, Any]], scene: str,
 
 
 # ---------------------------------------------------------------------------------------------------------- document
-def write_report(inputs: Inputs, out: Path) -> Path:
+def plot_psnr_bars(records: Sequence[Mapping[str, Any]], path: Path, methods: Sequence[str]) -> Path:
+    """Test PSNR per scene and method (bars: mean over seeds; whiskers: the seeds' range)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = sorted({r["scene"] for r in records})
+    present = [m for m in methods if any(r["method"] == m for r in records)]
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(scenes) * max(1, len(present)) / 2, 3.6), dpi=120)
+    width = 0.8 / max(1, len(present))
+    for j, m in enumerate(present):
+        for i, scene in enumerate(scenes):
+            values = [r["metrics"]["psnr"] for r in records if r["method"] == m and r["scene"] == scene]
+            if not values:
+                continue
+            mean = statistics.fmean(values)
+            x = i + (j - (len(present) - 1) / 2) * width
+            ax.bar(x, mean, width, color=f"C{j}", label=label_of(m, records) if i == 0 else None)
+            if len(values) > 1:
+                ax.vlines(x, min(values), max(values), color="black", linewidth=1)
+            ax.text(x, mean + 0.1, f"{mean:.2f}", ha="center", va="bottom", fontsize=6, rotation=90)
+    low = min((r["metrics"]["psnr"] for r in records), default=0.0)
+    ax.set_ylim(max(0.0, low - 3), None)
+    ax.set_xticks(range(len(scenes)))
+    ax.set_xticklabels(scenes)
+    ax.set_ylabel("test PSNR (dB)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+GROUP_TITLES = {"CPU": "CPU (no GPU: the torch rasterizer)", "GPU": "GPU (gsplat)"}
+
+
+def _group_sections(inputs: Inputs, records: List[Dict[str, Any]], assets: Path, kind: str) -> List[str]:
+    """The sections of one machine kind (CPU or GPU figures, never mixed)."""
+    rel = lambda p: f"{assets.name}/{p.name}"  # noqa: E731
+    tag = kind.lower()
+    cards = sorted({r["card"] for r in records})
+    commits = sorted({r["git_commit"] for r in records})
+    dates = sorted(r["finished_at"][:10] for r in records)
+    hosts = sorted({r.get("host", "?") for r in records})
+    scales = sorted({r.get("scale", "paper") for r in records})
+    parts = ["", f"## {GROUP_TITLES[kind]}", "",
+             f"{len(records)} finished runs, {dates[0]} to {dates[-1]}; card: {', '.join(cards)}; host: "
+             f"{', '.join(hosts)}; scale: {', '.join(scales)}; commit: {', '.join(c[:12] for c in commits)}."]
+    main_methods = [m for m in MAIN_METHODS if any(r["method"] == m for r in records)]
+    listed = [m for m in METHODS if any(r["method"] == m for r in records)]
+    others = sorted({r["method"] for r in records} - set(METHODS) - {a.preset for a in ABLATION})
+    every = listed + others
+    if every:
+        plot = plot_psnr_bars(records, assets / f"psnr-{tag}.png", every)
+        parts += ["", "### Every row", "", rows_table(records, every), "", f"![test PSNR per scene]({rel(plot)})"]
+        base = base_table(records)
+        if base:
+            parts += ["", "### Against its own base", "", base]
+    if main_methods and len({r["views"] for r in records}) > 1:
+        plot = plot_psnr_vs_views(records, assets / f"psnr_vs_views-{tag}.png", main_methods)
+        parts += ["", "### Main table (paper layout)", "", main_table(records, main_methods), "",
+                  f"![PSNR vs views]({rel(plot)})"]
+    if main_methods:
+        parts += ["", "### Cost", "", cost_table(records, main_methods)]
+    ablation = ablation_table(records)
+    if ablation:
+        parts += ["", "### Ablation (PSF × CDW, DualDiff vs Difix-mode refiner)", "", ablation]
+    if main_methods:
+        parts += ["", "### Test views", ""]
+        for scene in sorted({r["scene"] for r in records if r["method"] in main_methods}):
+            grid = image_grid(inputs, records, scene, assets / f"grid-{tag}-{scene}.png", main_methods)
+            if grid:
+                parts += [f"![{scene}]({rel(grid)})", ""]
+    return parts
+
+
+def write_report(inputs: Inputs, out: Path, preamble: Optional[str] = None) -> Path:
     records = latest_ok(inputs.records)
     if not records:
         raise BenchmarkError(f"no finished run in {', '.join(inputs.sources)}")
     assets = out.parent / out.stem
-    rel = lambda p: f"{assets.name}/{p.name}"  # noqa: E731
     finished = {(r["run_id"], r["config_hash"]) for r in inputs.records if r["status"] == "ok"}
     errors = [r for r in inputs.records if r["status"] == "error" and (r["run_id"], r["config_hash"]) not in finished]
-    main_methods = [m for m in MAIN_METHODS if any(r["method"] == m for r in records)]
-    others = sorted({r["method"] for r in records} - set(MAIN_METHODS) - {a.preset for a in ABLATION})
-    cards = sorted({r["card"] for r in records})
-    commits = sorted({r["git_commit"] for r in records})
-    dates = sorted(r["finished_at"][:10] for r in records)
     parts = [
         "# Sparse-view results (LLFF)",
         "",
         f"Generated by `dualdiff3d-report {' '.join(inputs.sources)}` from {len(records)} finished runs of "
-        f"`dualdiff3d-sparse-view` ({dates[0]} to {dates[-1]}; card: {', '.join(cards)}; commit: "
-        f"{', '.join(c[:12] for c in commits)}). Metrics are ns-eval's (PSNR, SSIM, LPIPS-alex) on the test views "
-        "(every 8th image); the training views are spaced uniformly over the rest (FSGS protocol); mean ± std over "
-        "seeds of the mean over scenes. *Italic rows are the paper's numbers as reported (mean of its 8 LLFF scenes), "
-        "not reproduced here.*",
+        "`dualdiff3d-sparse-view`. Metrics are ns-eval's (PSNR, SSIM, LPIPS-alex) on the test views (every 8th "
+        "image); the training views are spaced uniformly over the rest (FSGS protocol). CPU and GPU figures sit under "
+        "their own headings and are never averaged together. *Italic rows are the paper's numbers as reported (mean "
+        "of its 8 LLFF scenes), not reproduced here.*",
     ]
-    if main_methods:
-        plot = plot_psnr_vs_views(records, assets / "psnr_vs_views.png", main_methods)
-        parts += ["", "## Main table", "", main_table(records, main_methods), "", f"![PSNR vs views]({rel(plot)})",
-                  "", "## Per scene", "", per_scene_table(records, main_methods),
-                  "", "## Cost", "", cost_table(records, main_methods)]
-    ablation = ablation_table(records)
-    if ablation:
-        parts += ["", "## Ablation (PSF × CDW, DualDiff vs Difix-mode refiner)", "", ablation]
-    if others:
-        parts += ["", "## Other methods", "", per_scene_table(records, others)]
-    if main_methods:
-        parts += ["", "## Test views", ""]
-        for scene in sorted({r["scene"] for r in records if r["method"] in main_methods}):
-            grid = image_grid(inputs, records, scene, assets / f"grid-{scene}.png", main_methods)
-            if grid:
-                parts += [f"![{scene}]({rel(grid)})", ""]
+    if preamble:
+        parts += ["", preamble.strip()]
+    for kind in ("CPU", "GPU"):
+        group = [r for r in records if machine_kind(r) == kind]
+        if group:
+            parts += _group_sections(inputs, group, assets, kind)
     if errors:
         parts += ["", "## Failed runs", ""]
         parts += [f"- {r['run_id']} ({r['finished_at']}): {_first_line(r.get('error'))}" for r in errors]
@@ -451,9 +587,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="dualdiff3d-report", description=__doc__.split("\n\n")[0])
     parser.add_argument("inputs", type=Path, nargs="+", help="results .jsonl files or .tar bundles of sparse_view.py")
     parser.add_argument("--out", type=Path, default=Path("docs/results.md"), help="markdown file (figures beside it)")
+    parser.add_argument("--preamble", type=Path, default=None,
+                        help="a markdown file whose text goes under the title (how the figures were made)")
     args = parser.parse_args(argv)
     try:
-        path = write_report(load_inputs(args.inputs), args.out)
+        preamble = args.preamble.read_text(encoding="utf-8") if args.preamble else None
+        path = write_report(load_inputs(args.inputs), args.out, preamble)
     except DualDiff3DError as err:
         return report_error(err, "dualdiff3d-report")
     print(f"wrote {path}")

@@ -48,11 +48,18 @@ METHODS: Dict[str, BenchmarkMethod] = {
         {f"{RRO}.refiner_mode": "difix", f"{RRO}.psf.enabled": False, f"{RRO}.cdw.enabled": False},
     ),
     "dualdiff3d": BenchmarkMethod("dualdiff3d", "DualDiff3D", {f"{RRO}.refiner_mode": "dualdiff"}),
+    # The same loop validated on its own 3 training views: no image beyond what the baselines see.
+    "dualdiff3d-trainval": BenchmarkMethod(
+        "dualdiff3d", "DualDiff3D (val: train)", {f"{RRO}.refiner_mode": "dualdiff", f"{RRO}.validation_views": "train"},
+    ),
     "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
 }
 """Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
 MAIN_METHODS = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d")
 """The three columns of the paper's main table, in its order."""
+BASE_OF = {"dualdiff3d": "dualdiff3d-plain", "dualdiff3d-trainval": "dualdiff3d-plain",
+           "dualdiff3d-difix": "dualdiff3d-plain", "dropgaussian-dualdiff3d": "dropgaussian"}
+"""Each RRO row's base: the same model trained on the real views only (the "never below its base" check)."""
 
 
 @dataclass(frozen=True)

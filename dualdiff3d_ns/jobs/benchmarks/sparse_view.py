@@ -38,7 +38,9 @@ import signal
 import subprocess
 import sys
 import tarfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
@@ -214,6 +216,61 @@ class Schedule:
         return out
 
 
+# ----------------------------------------------------------------------------------------------------------- scales
+CPU_MODEL = {
+    "pipeline.model.rasterizer_backend": "torch",
+    "pipeline.model.num_downscales": 0,
+    "pipeline.model.num_random": 3000,
+    "pipeline.model.warmup_length": 100,
+    "pipeline.model.refine_every": 50,
+    "pipeline.model.sh_degree_interval": 200,
+}
+"""3DGS settings of the CPU scale (also the refiner triplets' recipe, docs/refiner.md): the pure-torch rasterizer, full
+resolution from the start, 3,000 random initial Gaussians, densification every 50 iterations from 100 on."""
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Defaults of one benchmark size; an explicit command-line flag always wins over them."""
+
+    description: str
+    scene_names: Optional[Tuple[str, ...]] = None
+    """Scenes of --data-root to run (None: every LLFF scene there)."""
+    views: Tuple[int, ...] = PAPER_VIEWS
+    methods: Tuple[str, ...] = MAIN_METHODS
+    seeds_of: Mapping[str, Tuple[int, ...]] = field(default_factory=dict)
+    """Per-method seeds (the others: seed 0)."""
+    iterations: int = TOTAL_ITERATIONS
+    downscale_factor: Optional[int] = None
+    common: Mapping[str, Any] = field(default_factory=dict)
+    """--set fields of the scale (a --set of the same field wins)."""
+    jobs: int = 1
+
+
+CPU_TABLE = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d", "dualdiff3d-trainval", "dropgaussian",
+             "dropgaussian-dualdiff3d")
+"""Rows of the CPU benchmark (issue 12): plain, Difix-mode, DualDiff3D validated on held-out and on training views,
+DropGaussian and DualDiff3D on DropGaussian."""
+CPU_ITERATIONS = 1000
+SCALES: Dict[str, Scale] = {
+    "paper": Scale("the paper's: every scene, 3/6/9 views, 60k iterations, images_8 (504x378), the CUDA rasterizer"),
+    "cpu": Scale(
+        "a 2-core CPU: fern and flower, 3 views, 1k iterations (the paper's shape: half plain, 15 rounds, 4 "
+        "validations a round), images_8 read at a quarter (126x94), the torch rasterizer, two runs at once",
+        scene_names=("fern", "flower"),
+        views=(3,),
+        methods=CPU_TABLE,
+        seeds_of={"dualdiff3d-plain": (0, 1), "dualdiff3d": (0, 1)},
+        iterations=CPU_ITERATIONS,
+        downscale_factor=32,
+        # DropGaussian's ramp r_t = 0.2 t / T over the whole run (its presets carry the paper's T = 10k).
+        common={**CPU_MODEL, "pipeline.model.drop_rate_ramp": CPU_ITERATIONS},
+        jobs=2,
+    ),
+}
+"""Named benchmark sizes (--scale)."""
+
+
 # ----------------------------------------------------------------------------------------------------------- scenes
 def is_llff_scene(path: Path) -> bool:
     return (path / "poses_bounds.npy").is_file()
@@ -277,8 +334,11 @@ def card_name() -> str:
         return "unknown"
 
 
-def child_env() -> Dict[str, str]:
+def child_env(jobs: int = 1) -> Dict[str, str]:
     env = os.environ.copy()
+    if jobs > 1:
+        # Runs side by side must not each start a thread per core (on 2 cores that slows both several times over).
+        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // jobs)))
     env.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")  # torch >= 2.6 refuses nerfstudio checkpoints otherwise
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
@@ -327,6 +387,10 @@ class Settings:
     git_commit: Optional[str] = None
     """Recorded commit; None: git rev-parse HEAD of the checkout the code runs from ("unknown" outside one)."""
     dry_run: bool = False
+    scale: str = "paper"
+    """--scale name, recorded in every line (the report keeps scales apart)."""
+    jobs: int = 1
+    """Runs trained at once (separate processes; each gets OMP_NUM_THREADS = cores / jobs unless it is set)."""
 
     @property
     def images_dir(self) -> Path:
@@ -448,7 +512,7 @@ def _segments(run_dir: Path) -> List[Dict[str, Any]]:
     return json.loads(path.read_text()) if path.exists() else []
 
 
-def _run_process(cmd: List[str], log_path: Path, deadline: Optional[float]) -> Tuple[int, float, bool]:
+def _run_process(cmd: List[str], log_path: Path, deadline: Optional[float], jobs: int = 1) -> Tuple[int, float, bool]:
     """Run a command into a log file; at the deadline interrupt it (SIGINT, then SIGTERM, then SIGKILL).
     Returns (exit code, seconds, interrupted)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -457,7 +521,7 @@ def _run_process(cmd: List[str], log_path: Path, deadline: Optional[float]) -> T
     with open(log_path, "a", encoding="utf-8") as log:
         log.write(f"\n$ {' '.join(cmd)}\n")
         log.flush()
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env())
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(jobs))
         try:
             while True:
                 timeout = None if deadline is None else max(0.0, deadline - time.time())
@@ -524,7 +588,7 @@ def train(planned: PlannedRun, settings: Settings) -> Path:
         shutil.rmtree(run_dir)  # a start that left no checkpoint: begin again
     cmd = train_command(planned, settings, resume_from=resume)
     log = settings.logs_dir / f"{planned.run.run_id}-{planned.config_hash}.train.log"
-    rc, seconds, interrupted = _run_process(cmd, log, settings.deadline)
+    rc, seconds, interrupted = _run_process(cmd, log, settings.deadline, settings.jobs)
     run_dir.mkdir(parents=True, exist_ok=True)
     segments = _segments(run_dir) + [{"seconds": round(seconds, 2), "start_step": 0 if resume is None else resume + 1,
                                       "interrupted": interrupted, "exit_code": rc}]
@@ -545,7 +609,7 @@ def evaluate(planned: PlannedRun, run_dir: Path, settings: Settings) -> Dict[str
     cmd = [*tool("ns-eval"), "--load-config", str(run_dir / "config.yml"), "--output-path", str(run_dir / "eval.json"),
            "--render-output-path", str(renders)]
     log = settings.logs_dir / f"{planned.run.run_id}-{planned.config_hash}.eval.log"
-    rc, _, _ = _run_process(cmd, log, None)
+    rc, _, _ = _run_process(cmd, log, None, settings.jobs)
     if rc != 0 or not (run_dir / "eval.json").is_file():
         raise RuntimeError(f"ns-eval exited {rc}; log {log}:\n{_tail(log)}")
     return json.loads((run_dir / "eval.json").read_text())["results"]
@@ -618,7 +682,8 @@ def read_rro_summary(run_dir: Path) -> Dict[str, Any]:
     """Round count, rollbacks and the seconds spent inside refinement rounds, from the loop's rro_summary.json."""
     path = run_dir / "rro_summary.json"
     if not path.is_file():
-        return dict.fromkeys(("refine_s", "refine_rounds", "rollbacks", "accepted_views", "refiner_mode", "refiner_weights"))
+        return dict.fromkeys(("refine_s", "refine_rounds", "rollbacks", "accepted_views", "rejected_views",
+                              "refiner_mode", "refiner_weights", "validation_views", "final_guard"))
     summary = json.loads(path.read_text())
     history = summary.get("history", [])
     return {
@@ -626,6 +691,11 @@ def read_rro_summary(run_dir: Path) -> Dict[str, Any]:
         "refine_rounds": int(summary.get("rounds", len(history))),
         "rollbacks": int(summary.get("rollbacks", 0)),
         "accepted_views": int(summary.get("accepted_views", 0)),
+        "rejected_views": int(summary.get("rejected_views", 0)),
+        # Which real views the rollback (and the final guard) validated on: the table labels each row with it.
+        "validation_views": summary.get("validation_views"),
+        # What the final guard compared and kept ({"kept": "final" | "best", "final_psnr", "best_psnr", ...}).
+        "final_guard": summary.get("final_guard"),
         "refiner_mode": summary.get("refiner_mode"),
         # None: the package's default weights (a tiny random-weight refiner until real DualDiff weights ship).
         "refiner_weights": summary.get("refiner_weights") or "default",
@@ -674,6 +744,7 @@ def collect(
         "method": run.method,
         "label": planned.method.label,
         "base": planned.method.base,
+        "scale": settings.scale,
         "seed": run.seed,
         "iterations": schedule["iterations"],
         "schedule": schedule,
@@ -707,7 +778,8 @@ def error_record(planned: PlannedRun, settings: Settings, env: Dict[str, Any], m
     return {
         "schema": SCHEMA_VERSION, "run_id": run.run_id, "status": "error", "scene": run.scene_name,
         "data": str(run.scene), "views": run.views, "method": run.method, "label": planned.method.label,
-        "base": planned.method.base, "seed": run.seed, "iterations": settings.schedule.resolved()["iterations"],
+        "base": planned.method.base, "scale": settings.scale, "seed": run.seed,
+        "iterations": settings.schedule.resolved()["iterations"],
         "schedule": settings.schedule.resolved(), "overrides": planned.overrides, "config_hash": planned.config_hash,
         "error": message[-4000:], **env,
         "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -715,9 +787,14 @@ def error_record(planned: PlannedRun, settings: Settings, env: Dict[str, Any], m
 
 
 # ----------------------------------------------------------------------------------------------------------- matrix
-def matrix(scenes: Sequence[Path], views: Sequence[int], methods: Sequence[str], seeds: Sequence[int]) -> List[Run]:
-    """Scene, then views, then seed, then method: every method of a (scene, views, seed) finishes close together."""
-    return [Run(scene, v, m, s) for scene in scenes for v in views for s in seeds for m in methods]
+def matrix(scenes: Sequence[Path], views: Sequence[int], methods: Sequence[str], seeds: Sequence[int],
+           seeds_of: Optional[Mapping[str, Sequence[int]]] = None) -> List[Run]:
+    """Scene, then views, then seed, then method: every method of a (scene, views, seed) finishes close together.
+    seeds_of: per-method seeds instead of `seeds` (a scale's "2 seeds for plain and DualDiff3D, 1 for the rest")."""
+    seeds_of = seeds_of or {}
+    every = sorted({s for m in methods for s in seeds_of.get(m, seeds)})
+    return [Run(scene, v, m, s) for scene in scenes for v in views for s in every for m in methods
+            if s in seeds_of.get(m, seeds)]
 
 
 def pending(planned: Sequence[PlannedRun], records: Iterable[Mapping[str, Any]]) -> List[PlannedRun]:
@@ -738,13 +815,20 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
     todo = pending(planned, previous)
     print(f"[sparse-view] {len(planned)} runs, {len(planned) - len(todo)} already in {settings.out}, "
           f"{len(todo)} to do; schedule {settings.schedule.resolved()}; card {env['card']}; commit {commit}", flush=True)
+    if settings.dry_run:
+        for i, p in enumerate(todo, start=1):
+            print(f"[sparse-view] {i}/{len(todo)} {p.run.run_id} ({p.config_hash})\n  $ {' '.join(train_command(p, settings))}",
+                  flush=True)
+        return [], 0, False
     new: List[Dict[str, Any]] = []
-    errors = 0
-    for i, p in enumerate(todo, start=1):
+    lock = threading.Lock()
+    out_of_time = threading.Event()
+
+    def one(i: int, p: PlannedRun) -> Optional[Dict[str, Any]]:
+        """Train, evaluate and record one run; None when the deadline stopped it (it resumes next time)."""
         head = f"[sparse-view] {i}/{len(todo)} {p.run.run_id} ({p.config_hash})"
-        if settings.dry_run:
-            print(f"{head}\n  $ {' '.join(train_command(p, settings))}", flush=True)
-            continue
+        if out_of_time.is_set():
+            return None
         try:
             print(f"{head}: training", flush=True)
             run_dir = train(p, settings)
@@ -757,14 +841,21 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
                   f"{record['metrics']['lpips']:.3f}, wall {record['wall_s']:.0f} s", flush=True)
         except Deadline:
             print(f"{head}: out of time (--deadline-minutes); resumes from its last checkpoint next time", flush=True)
-            return new, errors, True
+            out_of_time.set()
+            return None
         except (RuntimeError, OSError, KeyError, ValueError) as err:
-            errors += 1
             record = error_record(p, settings, env, f"{type(err).__name__}: {err}")
             print(f"{head}: FAILED: {record['error'][-1500:]}", flush=True)
-        append_record(settings.out, record)
-        new.append(record)
-    return new, errors, False
+        with lock:
+            append_record(settings.out, record)
+            new.append(record)
+        return record
+
+    # Runs are independent processes: --jobs of them at once (threads only wait on their subprocess).
+    with ThreadPoolExecutor(max_workers=settings.jobs) as pool:
+        list(pool.map(lambda item: one(*item), enumerate(todo, start=1)))
+    errors = sum(1 for r in new if r["status"] != "ok")
+    return new, errors, out_of_time.is_set()
 
 
 def bundle(out: Path, tar_path: Path) -> Path:
@@ -808,15 +899,19 @@ def build_parser() -> argparse.ArgumentParser:
     add("--views", type=int, nargs="+", default=None, help=f"training view counts (default {list(PAPER_VIEWS)})")
     add("--methods", nargs="+", default=None,
         help=f"benchmark methods ({', '.join(METHODS)}) or preset names (default: {' '.join(MAIN_METHODS)})")
-    add("--seeds", type=int, nargs="+", default=[0])
+    add("--scale", choices=sorted(SCALES), default="paper",
+        help="defaults of one benchmark size: " + "; ".join(f"{k}: {v.description}" for k, v in SCALES.items()))
+    add("--seeds", type=int, nargs="+", default=None, help="seeds of every method (default: the scale's; paper: 0)")
+    add("--jobs", type=int, default=None, help="runs trained at once (default: the scale's; cpu: 2)")
     add("--ablation", action="store_true",
         help=f"the paper's ablation: {ABLATION_VIEWS} views, presets {ABLATION[0].preset} ... {ABLATION[-1].preset}")
-    add("--iters", type=int, default=TOTAL_ITERATIONS, help="training iterations of every method (paper: 60000)")
+    add("--iters", type=int, default=None, help="training iterations of every method (paper: 60000; cpu: 1000)")
     add("--plain-iters", type=int, default=None, help="iterations before the first round (default iters/2)")
     add("--refine-every", type=int, default=None, help="iterations between rounds (default: 15 rounds, 2000 at 60k)")
     add("--validate-every", type=int, default=None, help="iterations between validations (default refine-every/4)")
     add("--refiner-weights", default=None, help="rro.refiner_weights of the RRO methods")
-    add("--downscale-factor", type=int, default=None, help="LLFF images_N (default: the dataparser's, 8)")
+    add("--downscale-factor", type=int, default=None,
+        help="LLFF images_N, read at 8/N of images_8 past 8 (default: the scale's; paper: the dataparser's 8)")
     add("--set", dest="common", action="append", default=[], metavar="KEY=VALUE",
         help="a dotted config field (YAML value) for every method that has it, e.g. pipeline.model.num_random=5000")
     add("--runs-dir", type=Path, default=DEFAULT_RUNS_DIR, help="nerfstudio output dir of the runs")
@@ -837,27 +932,36 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         data_root = args.data_root
         if data_root is None and DEFAULT_DATA_ROOT.is_dir():
             data_root = DEFAULT_DATA_ROOT
-        scenes = find_scenes(data_root, args.scene, args.scene_names)
+        scale = SCALES[args.scale]
+        scenes = find_scenes(data_root, args.scene, args.scene_names or scale.scene_names)
         if args.ablation:
             methods = args.methods or [v.preset for v in ABLATION]
             views = args.views or [ABLATION_VIEWS]
         else:
-            methods = args.methods or list(MAIN_METHODS)
-            views = args.views or list(PAPER_VIEWS)
+            methods = args.methods or list(scale.methods)
+            views = args.views or list(scale.views)
+        jobs = args.jobs if args.jobs is not None else scale.jobs
+        if jobs < 1:
+            raise BenchmarkError(f"--jobs must be >= 1, got {jobs}")
         settings = Settings(
             out=args.out,
             runs_dir=args.runs_dir,
-            schedule=Schedule(args.iters, args.plain_iters, args.refine_every, args.validate_every),
-            common=_parse_set(args.common),
+            schedule=Schedule(args.iters if args.iters is not None else scale.iterations, args.plain_iters,
+                              args.refine_every, args.validate_every),
+            common={**scale.common, **_parse_set(args.common)},
             refiner_weights=args.refiner_weights,
-            downscale_factor=args.downscale_factor,
+            downscale_factor=args.downscale_factor if args.downscale_factor is not None else scale.downscale_factor,
+            jobs=jobs,
+            scale=args.scale,
             grid_view=args.grid_view,
             image_width=args.image_width,
             deadline=None if args.deadline_minutes is None else start + 60 * args.deadline_minutes,
             git_commit=args.git_commit,
             dry_run=args.dry_run,
         )
-        new, errors, out_of_time = run_matrix(matrix(scenes, views, methods, args.seeds), settings)
+        seeds = args.seeds if args.seeds is not None else [0]
+        runs = matrix(scenes, views, methods, seeds, None if args.seeds is not None else scale.seeds_of)
+        new, errors, out_of_time = run_matrix(runs, settings)
     except DualDiff3DError as err:
         return report_error(err, "dualdiff3d-sparse-view")
     if args.bundle is not None and not args.dry_run:
