@@ -35,6 +35,7 @@ from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.rasterize import rasterization
+from dualdiff3d_ns.viewer_camera import OpenOnTrainingCamera
 
 
 class ModelConfigError(DualDiff3DError, ValueError):
@@ -48,6 +49,7 @@ _RANGES = (
     ("init_opacity", lambda v: 0.0 < v < 1.0, "in (0, 1) (activated opacity)"),
     ("drop_rate_max", lambda v: 0.0 <= v < 1.0, "in [0, 1) (0 = DropGaussian off)"),
     ("drop_rate_ramp", lambda v: v >= 0, ">= 0 (iterations)"),
+    ("viewer_start_camera", lambda v: v >= 0 and float(v).is_integer(), "an index >= 0"),
     ("sh_degree", lambda v: 0 <= v <= 4, "in 0..4"),
     ("sh_degree_interval", lambda v: v >= 1, ">= 1 (iterations)"),
     ("refine_every", lambda v: v >= 1, ">= 1 (iterations)"),
@@ -78,6 +80,9 @@ class DualDiff3DModelConfig(SplatfactoModelConfig):
     Renders for eval, the viewer and RRO pseudo-views never drop."""
     drop_rate_ramp: int = 10000
     """Iterations over which the drop rate grows linearly from 0 to drop_rate_max (DropGaussian: r_t = γ·t/T, T=10k)."""
+    viewer_start_camera: int = 0
+    """Training camera (index in the train split) every viewer browser opens on (nerfstudio's own start looks past
+    forward-facing scenes)."""
 
     def check(self) -> None:
         """ModelConfigError naming the first field out of its range (`_RANGES`) or a splatfacto option we refuse."""
@@ -133,6 +138,8 @@ class DualDiff3DModel(SplatfactoModel):
         # written into scene checkpoints.
         self._perceptual: Dict[str, torch.nn.Module] = {}
         self.step = 0
+        # Found by nerfstudio's viewer on the pipeline (a ViewerControl): opens browsers on a training camera.
+        self.viewer_start = OpenOnTrainingCamera(self.config.viewer_start_camera)
         self.crop_box = None
         if self.config.background_color == "random":
             self.background_color = torch.tensor([0.1490, 0.1647, 0.2157])  # viser's background, for eval only

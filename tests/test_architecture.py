@@ -19,7 +19,7 @@ ROOMS: List[Tuple[str, Tuple[str, ...]]] = [
     ("rasterize", ("rasterize",)),
     ("data", ("data",)),
     ("refiner", ("refiner",)),
-    ("model", ("model",)),
+    ("model", ("model", "viewer_camera")),
     ("rro", ("rro",)),
     ("methods", ("method_configs", "train", "trainer", "__init__")),
     ("jobs", ("jobs",)),
