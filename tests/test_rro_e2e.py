@@ -80,6 +80,13 @@ def test_training_runs_refinement_rounds_and_logs_every_decision(trained):
     assert validations == list(range(40, ITERS, 5))
     rollbacks = [e for e in events if e["event"] == "rollback"]
     assert len(rollbacks) == summary["rollbacks"]
+    # The final guard ran once, after the last iteration, and kept the better of the last and the best validated
+    # scene; the final checkpoint holds what it kept (validated again here from the logged numbers).
+    guards = [e for e in events if e["event"] == "final_guard"]
+    assert len(guards) == 1 and summary["final_guard"] == {k: v for k, v in guards[0].items() if k != "event"}
+    guard = guards[0]
+    assert guard["kept"] == ("best" if guard["final_psnr"] < guard["best_psnr"] else "final")
+    assert guard["best_psnr"] >= max(e["psnr"] for e in events if e["event"] == "validation" and e["step"] == 40)
 
 
 def test_tensorboard_shows_rounds_images_and_the_pseudo_view_loss(trained):
@@ -139,9 +146,19 @@ def test_resume_from_a_mid_rro_checkpoint_restores_the_pool_and_continues_rounds
     assert [h["step"] for h in summary["history"]] == [40, 60, 80]
 
 
-def test_ns_eval_evaluates_the_refined_scene(workdir, trained):
+def test_ns_eval_evaluates_the_refined_scene_and_the_summary_picture_shows_it(workdir, trained):
     out = workdir / "eval.json"
-    run([str(BIN / "ns-eval"), "--load-config", str(trained / "config.yml"), "--output-path", str(out)], timeout=600,
-        cwd=workdir)
+    renders = workdir / "renders"
+    run([str(BIN / "ns-eval"), "--load-config", str(trained / "config.yml"), "--output-path", str(out),
+         "--render-output-path", str(renders)], timeout=600, cwd=workdir)
     results = json.loads(out.read_text())["results"]
     assert {"psnr", "ssim", "lpips"} <= results.keys() and results["psnr"] > 5.0
+    # The README demo's last step: one picture (test view gt | render; a pseudo-view I_low | I_refine | M).
+    picture = workdir / "summary.png"
+    printed = run([str(BIN / "dualdiff3d-summary"), str(trained), "--eval", str(out), "--renders", str(renders),
+                   "--out", str(picture)], timeout=300, cwd=workdir)
+    assert str(picture) in printed.stdout
+    from PIL import Image
+
+    with Image.open(picture) as image:
+        assert image.width >= 900 and image.height >= 500

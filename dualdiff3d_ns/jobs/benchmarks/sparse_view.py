@@ -49,6 +49,7 @@ from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.config_fields import get_field, has_field
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
 from dualdiff3d_ns.presets import PRESET_DIR, find_preset
+from dualdiff3d_ns.jobs.run_files import RunFilesError, latest_pseudo_view, pseudo_view_images, test_view_pair
 
 from .report import summary_table
 from .schema import (
@@ -629,20 +630,13 @@ def _save_png(image, path: Path, width: int) -> None:
 
 
 def save_test_view(run_dir: Path, view: int, images_dir: Path, render_name: str, gt_name: str, width: int) -> None:
-    """Split ns-eval's render of test view `view` (splatfacto writes [ground truth | prediction] side by side)."""
-    from PIL import Image
-
-    path = run_dir / "eval_renders" / f"eval_img_{view:04d}.png"
-    if not path.is_file():
-        found = sorted(p.name for p in (run_dir / "eval_renders").glob("*.png"))
-        raise RuntimeError(f"{path}: no such ns-eval render (found {found[:4]}...); --grid-view {view} too large?")
-    with Image.open(path) as combined:
-        combined = combined.convert("RGB")
-        half = combined.width // 2
-        if combined.width % 2:
-            raise RuntimeError(f"{path}: width {combined.width} is not [ground truth | prediction]")
-        _save_png(combined.crop((0, 0, half, combined.height)), images_dir / gt_name, width)
-        _save_png(combined.crop((half, 0, combined.width, combined.height)), images_dir / render_name, width)
+    """Save ns-eval's ground truth and render of test view `view` as two small PNGs."""
+    try:
+        gt, render = test_view_pair(run_dir / "eval_renders", view)
+    except RunFilesError as err:
+        raise RuntimeError(f"{err} (--grid-view {view})") from err
+    _save_png(gt, images_dir / gt_name, width)
+    _save_png(render, images_dir / render_name, width)
 
 
 def read_events(run_dir: Path) -> Dict[str, Any]:
@@ -655,10 +649,8 @@ def read_events(run_dir: Path) -> Dict[str, Any]:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     train_total: List[float] = []
-    masks: Dict[Tuple[int, int], bytes] = {}
-    refined: Dict[Tuple[int, int], bytes] = {}
     for events in files:
-        acc = EventAccumulator(str(events), size_guidance={"scalars": 0, "images": 0})
+        acc = EventAccumulator(str(events), size_guidance={"scalars": 0, "images": 1})
         acc.Reload()
         tags = acc.Tags()
         for tag in tags.get("scalars", []):
@@ -667,17 +659,11 @@ def read_events(run_dir: Path) -> Dict[str, Any]:
                 out["peak_gpu_mb"] = max(values + ([out["peak_gpu_mb"]] if out["peak_gpu_mb"] is not None else []))
             if tag == "Train Total (time)" and values:
                 train_total.append(values[-1])
-        for tag in tags.get("images", []):
-            match = re.fullmatch(r"RRO/view_(\d+)/(M|refined)", tag)
-            if match:
-                store = masks if match.group(2) == "M" else refined
-                for event in acc.Images(tag):
-                    store[(int(match.group(1)), event.step)] = event.encoded_image_string
     out["train_s"] = sum(train_total) if train_total else None
-    if masks:
-        view = min(v for v, _ in masks)
-        step = max(s for v, s in masks if v == view)
-        out["cdw_mask"], out["pseudo_view"], out["cdw_step"] = masks[(view, step)], refined.get((view, step)), step
+    logged = pseudo_view_images(run_dir)
+    if logged:
+        _, step, images = latest_pseudo_view(logged)
+        out["cdw_mask"], out["pseudo_view"], out["cdw_step"] = images.get("M"), images.get("refined"), step
     return out
 
 
