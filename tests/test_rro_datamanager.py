@@ -138,3 +138,13 @@ def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path
 def test_a_refiner_option_no_refiner_accepts_fails_at_setup_naming_the_field():
     with pytest.raises(RROConfigError, match="rro.refiner.noise_strength"):
         _datamanager(refiner=RefinerOptions(noise_strength=2.0))
+
+
+@pytest.mark.parametrize("field, value", [("refine_every", 0), ("validate_every", 0), ("refine_start", -1),
+                                          ("rollback_patience", 0), ("refine_stop", -5)])
+def test_a_bad_schedule_value_is_refused_when_the_config_is_built(field, value):
+    """Checked in RROConfig itself, i.e. when ns-train parses its flags: before any scene is loaded."""
+    from dualdiff3d_ns.rro.config import RROConfig
+
+    with pytest.raises(RROConfigError, match=f"rro.{field}"):
+        RROConfig(**{field: value})

@@ -142,6 +142,14 @@ class RROConfig:
     """Candidates per round whose images (I_low, I_refine, reference, M, each confidence term) go to tensorboard."""
 
     def __post_init__(self) -> None:
+        # Schedule values are checked here, when the command line is parsed, not once the scene has loaded.
+        for name, value, low in (("refine_start", self.refine_start, 0), ("refine_every", self.refine_every, 1),
+                                 ("validate_every", self.validate_every, 1),
+                                 ("rollback_patience", self.rollback_patience, 1)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise RROConfigError(f"rro.{name} must be an integer >= {low}, got {value!r}")
+        if self.refine_stop is not None and self.refine_stop < 0:
+            raise RROConfigError(f"rro.refine_stop must be >= 0 or None, got {self.refine_stop}")
         if not 0.0 < self.real_view_ratio <= 1.0:
             raise RROConfigError(f"rro.real_view_ratio must be in (0, 1], got {self.real_view_ratio}")
         if self.num_refine_samples < 1:
