@@ -8,6 +8,8 @@ two differences at the edges of a run and none in training itself:
   that folder's config.yml before its set-up (data read, model built) succeeded: nerfstudio's ``train.main`` saves
   the config before anything is read, so a start that fails would leave a good run's checkpoints beside a config
   that no longer describes them.
+- ``--load-dir`` / ``--load-checkpoint``: a missing, unreadable or foreign checkpoint is one line naming the file
+  (nerfstudio asserts, or fails deep inside torch.load / load_state_dict with a traceback).
 
 The methods' TrainerConfig names this Trainer as its ``_target``; config.yml stores that class, and ns-eval,
 ns-viewer and ``ns-train --load-config`` read it back like any TrainerConfig (they build only the pipeline).
@@ -15,17 +17,60 @@ ns-viewer and ``ns-train --load-config`` read it back like any TrainerConfig (th
 
 from __future__ import annotations
 
+import os
+import re
 from dataclasses import dataclass, field
-from typing import Literal, Type
+from pathlib import Path
+from typing import Any, Dict, Literal, Type
 
+import torch
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from dualdiff3d_ns.errors import one_line_errors
+from dualdiff3d_ns.errors import DualDiff3DError, one_line_errors
 from dualdiff3d_ns.rro.datamanager import RRODatamanager
 
 CONFIG_FILE = "config.yml"
+CHECKPOINT_NAME = re.compile(r"step-(\d+)\.ckpt")
+"""nerfstudio's checkpoint file names (Trainer.save_checkpoint)."""
+CHECKPOINT_KEYS = ("step", "pipeline", "optimizers", "scalers")
+"""What a nerfstudio checkpoint holds (Trainer.save_checkpoint)."""
+
+
+class CheckpointError(DualDiff3DError, ValueError):
+    """--load-dir / --load-checkpoint names no usable checkpoint; the message names the file."""
+
+
+def checkpoint_path(load_dir: Path, load_step: Any) -> Path:
+    """The checkpoint --load-dir [--load-step] means (nerfstudio: the latest step-N.ckpt), checked to exist."""
+    load_dir = Path(load_dir)
+    if not load_dir.is_dir():
+        raise CheckpointError(f"--load-dir {load_dir}: no such folder")
+    steps = sorted(int(m.group(1)) for name in os.listdir(load_dir) if (m := CHECKPOINT_NAME.fullmatch(name)))
+    if not steps:
+        raise CheckpointError(f"--load-dir {load_dir}: no step-NNNNNNNNN.ckpt checkpoint in it")
+    step = steps[-1] if load_step is None else int(load_step)
+    path = load_dir / f"step-{step:09d}.ckpt"
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint (steps there: {', '.join(map(str, steps[-5:]))})")
+    return path
+
+
+def read_checkpoint(path: Path) -> Dict[str, Any]:
+    """torch.load as nerfstudio calls it, with a one-line error naming the file when it is not a checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - torch raises many types for a truncated or foreign file
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {first})") from err
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a nerfstudio checkpoint (no {', '.join(missing)})")
+    return state
 
 
 @dataclass
@@ -59,6 +104,29 @@ class DualDiff3DTrainer(Trainer):
     def train(self) -> None:
         with one_line_errors():
             super().train()
+
+    def _load_checkpoint(self) -> None:
+        # nerfstudio 1.1.5's Trainer._load_checkpoint with its asserts and raw torch errors turned into one line; the
+        # loading itself (pipeline, optimizers, schedulers, grad scaler) is the same.
+        config = self.config
+        if config.load_dir is None and config.load_checkpoint is None:
+            CONSOLE.print("No Nerfstudio checkpoint to load, so training from scratch.")
+            return
+        path = checkpoint_path(config.load_dir, config.load_step) if config.load_dir is not None else config.load_checkpoint
+        state = read_checkpoint(path)
+        try:
+            self.pipeline.load_pipeline(state["pipeline"], state["step"])
+            self.optimizers.load_optimizers(state["optimizers"])
+            if "schedulers" in state and config.load_scheduler:
+                self.optimizers.load_schedulers(state["schedulers"])
+            self.grad_scaler.load_state_dict(state["scalers"])
+        except (RuntimeError, KeyError, ValueError) as err:
+            if isinstance(err, DualDiff3DError):
+                raise
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0][:240]
+            raise CheckpointError(f"{path}: does not fit this method's model ({type(err).__name__}: {first})") from err
+        self._start_step = state["step"] + 1
+        CONSOLE.print(f"Done loading Nerfstudio checkpoint from {path}")
 
     def _after_train(self) -> None:
         # nerfstudio 1.1.5's Trainer.train ends with _after_train, which saves the final checkpoint and then runs the

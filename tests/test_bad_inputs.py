@@ -165,6 +165,23 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
          "--timestamp", "demo", *NS_FLAGS, *LLFF_TINY],
         [f"images/{_first_image(broken).name}: unreadable image"], [broken, good_run], prog="ns-train")
 
+    # --- --load-dir: a truncated checkpoint, or a folder without any, is one line naming the file / folder
+    resume_scene = _copy(sample, root, "resume")
+    bad_ckpts = root / "bad-checkpoints"
+    bad_ckpts.mkdir()
+    (bad_ckpts / "step-000000099.ckpt").write_bytes(b"PK\x03\x04 truncated")
+    cases["truncated --load-dir checkpoint"] = Case(
+        [ns_train, "dualdiff3d-plain", "--data", str(resume_scene), "--output-dir", str(out), *NS_FLAGS,
+         "--load-dir", str(bad_ckpts), *LLFF_TINY],
+        ["step-000000099.ckpt: unreadable checkpoint"], [resume_scene, bad_ckpts], prog="ns-train")
+    no_ckpts = root / "no-checkpoints"
+    no_ckpts.mkdir()
+    (no_ckpts / "notes.txt").write_text("not a checkpoint\n")  # nerfstudio would fail parsing this file name
+    cases["--load-dir without checkpoints"] = Case(
+        [ns_train, "dualdiff3d-plain", "--data", str(resume_scene), "--output-dir", str(out), *NS_FLAGS,
+         "--load-dir", str(no_ckpts), *LLFF_TINY],
+        ["no-checkpoints: no step-NNNNNNNNN.ckpt checkpoint"], [resume_scene, no_ckpts], prog="ns-train")
+
     # --- dualdiff3d-refine never writes over its inputs
     refine_dir = _copy(sample, root, "refine")
     image = _first_image(refine_dir)
@@ -214,6 +231,7 @@ CASE_NAMES = [
     "num_random 0 (ns-train dualdiff3d)", "too many training views", "failing start reusing --timestamp",
     "refine --out is --input", "refine --out is --input spelled another way", "refine --out is --ref",
     "dualdiff3d-sample --num-views 1", "dualdiff3d-seed-weights from an empty folder", "LPIPS backbone missing",
+    "truncated --load-dir checkpoint", "--load-dir without checkpoints",
 ]
 
 
