@@ -8,6 +8,9 @@ two differences at the edges of a run and none in training itself:
   that folder's config.yml before its set-up (data read, model built) succeeded: nerfstudio's ``train.main`` saves
   the config before anything is read, so a start that fails would leave a good run's checkpoints beside a config
   that no longer describes them.
+- SIGTERM or Ctrl-C (SIGINT) during training: the iteration in progress finishes, a checkpoint of the last
+  finished iteration is written, and the run ends with one line naming it and the --load-dir to resume with (a
+  second Ctrl-C stops at once, as before).
 - ``--load-dir`` / ``--load-checkpoint``: a missing, unreadable or foreign checkpoint is one line naming the file
   (nerfstudio asserts, or fails deep inside torch.load / load_state_dict with a traceback).
 
@@ -19,11 +22,14 @@ from __future__ import annotations
 
 import os
 import re
+import signal
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Literal, Type
 
 import torch
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
@@ -36,6 +42,10 @@ CHECKPOINT_NAME = re.compile(r"step-(\d+)\.ckpt")
 """nerfstudio's checkpoint file names (Trainer.save_checkpoint)."""
 CHECKPOINT_KEYS = ("step", "pipeline", "optimizers", "scalers")
 """What a nerfstudio checkpoint holds (Trainer.save_checkpoint)."""
+
+
+class TrainingInterrupted(DualDiff3DError):
+    """SIGTERM / SIGINT stopped training; the message names the checkpoint written and how to resume."""
 
 
 class CheckpointError(DualDiff3DError, ValueError):
@@ -98,12 +108,44 @@ class DualDiff3DTrainer(Trainer):
     def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
         with one_line_errors():
             super().setup(test_mode=test_mode)
+        self.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                                                  self._stop_if_signalled))
         if comms.is_main_process() and isinstance(self.config, DualDiff3DTrainerConfig):
             self.config.save_config(keep_existing=False)
 
     def train(self) -> None:
-        with one_line_errors():
-            super().train()
+        self._stop_signal = None
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                handlers[sig] = signal.signal(sig, self._on_stop_signal)
+        try:
+            with one_line_errors():
+                super().train()
+        finally:
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+
+    def _on_stop_signal(self, signum, frame) -> None:
+        if self._stop_signal is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: stop now, as nerfstudio would
+        self._stop_signal = signal.Signals(signum).name
+        CONSOLE.print(f"[bold yellow]{self._stop_signal}: finishing this iteration, then saving a checkpoint")
+
+    def _stop_if_signalled(self, step: int) -> None:
+        """First BEFORE_TRAIN_ITERATION callback: after a stop signal, checkpoint the last finished iteration (all
+        of its callbacks ran) and end the run before anything of `step` happens."""
+        if getattr(self, "_stop_signal", None) is None:
+            return
+        last = step - 1
+        if last < self._start_step:
+            raise TrainingInterrupted(f"{self._stop_signal} before the first iteration: no checkpoint written")
+        self.save_checkpoint(last)
+        path = self.checkpoint_dir / f"step-{last:09d}.ckpt"
+        raise TrainingInterrupted(
+            f"{self._stop_signal} at step {step}: saved {path}; resume with the same command plus --load-dir "
+            f"{self.checkpoint_dir} and --max-num-iterations set to the steps still to train"
+        )
 
     def _load_checkpoint(self) -> None:
         # nerfstudio 1.1.5's Trainer._load_checkpoint with its asserts and raw torch errors turned into one line; the

@@ -1,0 +1,59 @@
+"""SIGTERM during ns-train: the iteration in progress finishes, a checkpoint of the last finished iteration is
+written, the run ends with one line naming it, and --load-dir resumes from it."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.conftest import BIN, run_cli
+
+pytestmark = pytest.mark.slow
+
+FLAGS = ["--vis", "tensorboard", "--logging.steps-per-log", "1", "--steps-per-save", "100000",
+         "--steps-per-eval-image", "100000", "--steps-per-eval-all-images", "100000",
+         "--pipeline.datamanager.cache-images", "gpu", "--pipeline.model.rasterizer-backend", "torch",
+         "--pipeline.model.num-downscales", "0", "--pipeline.model.num-random", "500"]
+DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+PROGRESS = re.compile(r"^\s*(\d+) \(\d+\.\d+%\)", re.MULTILINE)  # nerfstudio's progress rows
+
+
+def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(sample_scene, lpips_weights_dir,
+                                                                               tmp_path):
+    out = tmp_path / "outputs"
+    cmd = [str(BIN / "ns-train"), "dualdiff3d-plain", "--data", str(sample_scene), "--output-dir", str(out),
+           "--timestamp", "sig", "--max-num-iterations", "5000", *FLAGS, *DATA]
+    log = tmp_path / "train.log"
+    with open(log, "w") as stdout:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=stdout, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "DUALDIFF3D_DEBUG": ""})
+        deadline = time.time() + 600
+        while time.time() < deadline and proc.poll() is None:
+            steps = [int(s) for s in PROGRESS.findall(log.read_text(errors="replace"))]
+            if steps and max(steps) >= 10:
+                break
+            time.sleep(1)
+        assert proc.poll() is None, f"training ended early:\n{log.read_text()[-3000:]}"
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=300)
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
+    match = re.match(r"ns-train: error: SIGTERM at step (\d+): saved (\S+step-(\d+)\.ckpt); resume", lines[-1])
+    assert match, lines[-1]
+    step, path, saved = int(match.group(1)), Path(match.group(2)), int(match.group(3))
+    assert saved == step - 1 and step >= 10 and path.is_file()
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    assert state["step"] == saved and "_model.gauss_params.means" in state["pipeline"]
+
+    # Resume: nerfstudio trains --max-num-iterations more steps after the loaded one.
+    run_cli(cmd[:-len(FLAGS) - len(DATA)][:-2] + ["--max-num-iterations", "3", "--load-dir", str(path.parent),
+                                                  *FLAGS, *DATA], timeout=600, cwd=tmp_path)
+    final = sorted(path.parent.glob("step-*.ckpt"))[-1]
+    assert final.name == f"step-{saved + 3:09d}.ckpt"
