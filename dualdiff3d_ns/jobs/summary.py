@@ -21,6 +21,7 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 
 from dualdiff3d_ns.errors import report_error
+from dualdiff3d_ns.jobs.figures import pyplot, save_figure
 from dualdiff3d_ns.jobs.run_files import RunFilesError, latest_pseudo_view, pseudo_view_images, test_view_pair
 
 PROG = "dualdiff3d-summary"
@@ -57,10 +58,7 @@ def summary_lines(metrics: Dict[str, Any], rro: Optional[Dict[str, Any]]) -> str
 
 
 def write_summary(run_dir: Path, eval_json: Path, renders: Path, out: Path, test_view: int = 0) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from PIL import Image
 
     metrics = _read_json(eval_json, "ns-eval output")["results"]
@@ -93,11 +91,7 @@ def write_summary(run_dir: Path, eval_json: Path, renders: Path, out: Path, test
                 ax.imshow(image)
             ax.set_xlabel(caption, fontsize=8)
     fig.suptitle(f"{run_dir}\n{summary_lines(metrics, rro)}", fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def build_parser() -> argparse.ArgumentParser:

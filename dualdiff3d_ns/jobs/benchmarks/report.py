@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
+from dualdiff3d_ns.jobs.figures import pyplot, save_figure
 from .schema import ABLATION, BASE_OF, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
@@ -384,10 +385,7 @@ def summary_table(records: Sequence[Mapping[str, Any]]) -> str:
 
 # ---------------------------------------------------------------------------------------------------------- figures
 def plot_psnr_vs_views(records: Sequence[Mapping[str, Any]], path: Path, methods: Sequence[str] = MAIN_METHODS) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
     views = sorted({r["views"] for r in records if r["method"] in methods})
@@ -414,20 +412,13 @@ def plot_psnr_vs_views(records: Sequence[Mapping[str, Any]], path: Path, methods
     ax.set_title(f"LLFF: ours on {', '.join(scenes)}; paper: mean of 8 scenes", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def image_grid(inputs: Inputs, records: Sequence[Mapping[str, Any]], scene: str, path: Path,
                methods: Sequence[str] = MAIN_METHODS) -> Optional[Path]:
     """Rows: view counts of `scene`; columns: ground truth | each method | a pseudo-view and its CDW mask M."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = [r for r in records if r["scene"] == scene and r["method"] in methods]
     views = sorted({r["views"] for r in rows})
@@ -466,20 +457,13 @@ def image_grid(inputs: Inputs, records: Sequence[Mapping[str, Any]], scene: str,
                 ax.set_title(columns[j], fontsize=8)
     test_image = next((r.get("grid_test_image") for r in rows), None)
     fig.suptitle(f"{scene}: test image {test_image}", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------------------- document
 def plot_psnr_bars(records: Sequence[Mapping[str, Any]], path: Path, methods: Sequence[str]) -> Path:
     """Test PSNR per scene and method (bars: mean over seeds; whiskers: the seeds' range)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     scenes = sorted({r["scene"] for r in records})
     present = [m for m in methods if any(r["method"] == m for r in records)]
@@ -503,11 +487,7 @@ def plot_psnr_bars(records: Sequence[Mapping[str, Any]], path: Path, methods: Se
     ax.set_ylabel("test PSNR (dB)")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=6, loc="lower right")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 GROUP_TITLES = {"CPU": "CPU (no GPU: the torch rasterizer)", "GPU": "GPU (gsplat)"}
