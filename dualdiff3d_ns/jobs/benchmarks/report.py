@@ -317,12 +317,13 @@ def rows_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> 
         "\n\n- ± is half the range over the seeds listed. Validation views: the real views the RRO loop's rollback "
         "and final guard validate on (" + "; ".join(f"{k}: {v}" for k, v in VALIDATION_LABELS.items()) + "); the "
         "rows without RRO see only the training views. Final guard kept: final = the last scene, best = an earlier, "
-        "better-validating scene (RROConfig.final_guard); one entry per seed.")
+        "better-validating scene (RROConfig.final_guard); one entry per seed. Rows with other seed sets are not "
+        "directly comparable: compare seed by seed in the next table.")
 
 
 def base_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
     """Every RRO row against its own base on the same scene and seed: the "never below its base" check."""
-    lines = ["| Scene | Method | Base | Seeds | Δ PSNR | Δ SSIM | Δ LPIPS | Below its base? |", "|" + "---|" * 8]
+    lines = ["| Scene | Method | Base | Seeds | Δ PSNR | Δ SSIM | Δ LPIPS | PSNR below its base? |", "|" + "---|" * 8]
     found = False
     for scene in sorted({r["scene"] for r in records}):
         for m, base in BASE_OF.items():
@@ -339,7 +340,8 @@ def base_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
                 _spread(delta("psnr"), 2), _spread(delta("ssim"), 3), _spread(delta("lpips"), 3),
                 f"{sum(below)} of {len(below)} seeds" if any(below) else "no",
             ]) + " |")
-    return "\n".join(lines) + "\n\n- Δ = method − base on the test views (same scene, seed, schedule)." if found else None
+    return "\n".join(lines) + ("\n\n- Δ = method − base on the test views, paired by seed (same scene, seed, schedule); "
+                               "a positive Δ LPIPS is worse.") if found else None
 
 
 def ablation_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
@@ -462,29 +464,33 @@ def image_grid(inputs: Inputs, records: Sequence[Mapping[str, Any]], scene: str,
 
 # ---------------------------------------------------------------------------------------------------------- document
 def plot_psnr_bars(records: Sequence[Mapping[str, Any]], path: Path, methods: Sequence[str]) -> Path:
-    """Test PSNR per scene and method (bars: mean over seeds; whiskers: the seeds' range)."""
+    """Test PSNR per scene and method. Bars: the mean over the seeds every method of that scene ran (so the bars
+    compare like with like); dots: every seed of the method."""
     plt = pyplot()
-
     scenes = sorted({r["scene"] for r in records})
     present = [m for m in methods if any(r["method"] == m for r in records)]
     fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(scenes) * max(1, len(present)) / 2, 3.6), dpi=120)
     width = 0.8 / max(1, len(present))
-    for j, m in enumerate(present):
-        for i, scene in enumerate(scenes):
-            values = [r["metrics"]["psnr"] for r in records if r["method"] == m and r["scene"] == scene]
-            if not values:
+    for i, scene in enumerate(scenes):
+        at = [r for r in records if r["scene"] == scene]
+        seed_sets = [{r["seed"] for r in at if r["method"] == m} for m in present if any(r["method"] == m for r in at)]
+        shared = set.intersection(*seed_sets) if seed_sets else set()
+        for j, m in enumerate(present):
+            mine = [r for r in at if r["method"] == m]
+            if not mine:
                 continue
-            mean = statistics.fmean(values)
             x = i + (j - (len(present) - 1) / 2) * width
+            values = [r["metrics"]["psnr"] for r in mine if r["seed"] in shared] or [r["metrics"]["psnr"] for r in mine]
+            mean = statistics.fmean(values)
             ax.bar(x, mean, width, color=f"C{j}", label=label_of(m, records) if i == 0 else None)
-            if len(values) > 1:
-                ax.vlines(x, min(values), max(values), color="black", linewidth=1)
+            ax.plot([x] * len(mine), [r["metrics"]["psnr"] for r in mine], "k.", markersize=4)
             ax.text(x, mean + 0.1, f"{mean:.2f}", ha="center", va="bottom", fontsize=6, rotation=90)
     low = min((r["metrics"]["psnr"] for r in records), default=0.0)
     ax.set_ylim(max(0.0, low - 3), None)
     ax.set_xticks(range(len(scenes)))
     ax.set_xticklabels(scenes)
     ax.set_ylabel("test PSNR (dB)")
+    ax.set_title("bars: the seeds every row of the scene ran; dots: each seed", fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=6, loc="lower right")
     return save_figure(fig, path)
