@@ -174,6 +174,10 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
         [ns_train, "dualdiff3d-plain", "--data", str(resume_scene), "--output-dir", str(out), *NS_FLAGS,
          "--load-dir", str(bad_ckpts), *LLFF_TINY],
         ["step-000000099.ckpt: unreadable checkpoint"], [resume_scene, bad_ckpts], prog="ns-train")
+    cases["--load-step that is not in --load-dir"] = Case(
+        [ns_train, "dualdiff3d-plain", "--data", str(resume_scene), "--output-dir", str(out), *NS_FLAGS,
+         "--load-dir", str(bad_ckpts), "--load-step", "150", *LLFF_TINY],
+        ["step-000000150.ckpt: no such checkpoint (steps there: 99)"], [resume_scene, bad_ckpts], prog="ns-train")
     no_ckpts = root / "no-checkpoints"
     no_ckpts.mkdir()
     (no_ckpts / "notes.txt").write_text("not a checkpoint\n")  # nerfstudio would fail parsing this file name
@@ -231,7 +235,7 @@ CASE_NAMES = [
     "num_random 0 (ns-train dualdiff3d)", "too many training views", "failing start reusing --timestamp",
     "refine --out is --input", "refine --out is --input spelled another way", "refine --out is --ref",
     "dualdiff3d-sample --num-views 1", "dualdiff3d-seed-weights from an empty folder", "LPIPS backbone missing",
-    "truncated --load-dir checkpoint", "--load-dir without checkpoints",
+    "truncated --load-dir checkpoint", "--load-dir without checkpoints", "--load-step that is not in --load-dir",
 ]
 
 
