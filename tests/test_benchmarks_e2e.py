@@ -92,12 +92,13 @@ def test_report_renders_table_and_grid_from_the_bundle(bench):
     out = bench["root"] / "docs" / "results.md"
     run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.report", str(bundle), "--out", str(out)], timeout=300)
     text = out.read_text()
-    table = text.split("## Main table")[1].split("##")[0]
+    assert "## CPU" in text and "## GPU" not in text  # a CPU run sits under its own heading
+    table = text.split("### Main table")[1].split("###")[0]
     assert "| 3DGS (ours) |" in table and "| DualDiff3D (ours) |" in table and "*16.34*" in table
     plain, full = schema.read_records(bench["results"])
     assert f"{full['metrics']['psnr']:.2f}" in table and f"{plain['metrics']['psnr']:.2f}" in table
-    with Image.open(out.parent / "results" / "grid-sample.png") as grid:
+    with Image.open(out.parent / "results" / "grid-cpu-sample.png") as grid:
         assert grid.width > 4 * 80
-    with Image.open(out.parent / "results" / "psnr_vs_views.png") as plot:
+    with Image.open(out.parent / "results" / "psnr-cpu.png") as plot:
         assert plot.width > 300
     print(json.dumps({"wall_s": [plain["wall_s"], full["wall_s"]], "refine_s": full["refine_s"]}))

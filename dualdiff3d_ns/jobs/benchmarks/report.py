@@ -521,10 +521,11 @@ def _group_sections(inputs: Inputs, records: List[Dict[str, Any]], assets: Path,
         base = base_table(records)
         if base:
             parts += ["", "### Against its own base", "", base]
-    if main_methods and len({r["views"] for r in records}) > 1:
-        plot = plot_psnr_vs_views(records, assets / f"psnr_vs_views-{tag}.png", main_methods)
-        parts += ["", "### Main table (paper layout)", "", main_table(records, main_methods), "",
-                  f"![PSNR vs views]({rel(plot)})"]
+    if main_methods:
+        parts += ["", "### Main table (paper layout)", "", main_table(records, main_methods)]
+        if len({r["views"] for r in records if r["method"] in main_methods}) > 1:
+            plot = plot_psnr_vs_views(records, assets / f"psnr_vs_views-{tag}.png", main_methods)
+            parts += ["", f"![PSNR vs views]({rel(plot)})"]
     if main_methods:
         parts += ["", "### Cost", "", cost_table(records, main_methods)]
     ablation = ablation_table(records)
