@@ -469,7 +469,7 @@ def plot_psnr_bars(records: Sequence[Mapping[str, Any]], path: Path, methods: Se
     plt = pyplot()
     scenes = sorted({r["scene"] for r in records})
     present = [m for m in methods if any(r["method"] == m for r in records)]
-    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(scenes) * max(1, len(present)) / 2, 3.6), dpi=120)
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.2 + 1.1 * len(scenes) * max(1, len(present)) / 2), 3.6), dpi=120)
     width = 0.8 / max(1, len(present))
     for i, scene in enumerate(scenes):
         at = [r for r in records if r["scene"] == scene]
