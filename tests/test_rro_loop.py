@@ -320,12 +320,13 @@ def test_final_guard_off_or_without_rounds_does_nothing_and_survives_a_checkpoin
     optimizers = Optimizers(_optimizers(100), model.get_param_groups())
     assert _loop(model, final_guard=False).finish(80, model, optimizers) is None
     loop = _loop(model, cdw=False, refiner_factory=lambda device: _EchoRefiner())
+    # Built now, before the scene changes: _loop's views are renders of the model as it is when the loop is made.
+    other = _loop(model, cdw=False, refiner_factory=lambda device: _EchoRefiner())
     assert loop.finish(0, model, optimizers) is None  # no round ran: nothing validated to compare with
     loop.before_iteration(0, model, optimizers)
     with torch.no_grad():
         model.gauss_params["features_dc"].add_(1.0)
     loop.before_iteration(10, model, optimizers)  # a worse validation: not the best
     torch.save(loop.state_dict(), tmp_path / "loop.ckpt")
-    other = _loop(model, cdw=False, refiner_factory=lambda device: _EchoRefiner())
     other.load_state_dict(torch.load(tmp_path / "loop.ckpt", weights_only=True))
     assert other.best_psnr == loop.best_psnr and other.finish(20, model, optimizers)["kept"] == "best"
