@@ -242,6 +242,9 @@ def test_cpu_scale_plans_the_issue_table_with_two_seeds_for_plain_and_dualdiff3d
     expected = {f"{scene}-3v-{m}-s{seed}" for scene in ("fern", "flower") for m in sv.CPU_TABLE
                 for seed in ((0, 1) if m in ("dualdiff3d-plain", "dualdiff3d") else (0,))}
     assert set(planned) == expected and len(planned) == 16
+    # Two workers: every run with refinement rounds is started before the shorter base runs (longest first).
+    with_rounds = [("-plain-" not in r and "-dropgaussian-s" not in r) for r in planned]
+    assert with_rounds == sorted(with_rounds, reverse=True) and sum(with_rounds) == 10
     assert "'iterations': 1000, 'plain_iterations': 500" in text and "'rounds': 15" in text
     command = text.split("fern-3v-dropgaussian-s0")[1].split("\n")[1]  # the line after the run's name
     for flag in ("--pipeline.model.rasterizer_backend torch", "--pipeline.model.drop_rate_ramp 1000",

@@ -55,6 +55,7 @@ from .report import summary_table
 from .schema import (
     ABLATION,
     ABLATION_VIEWS,
+    BASE_OF,
     IMAGE_KEYS,
     MAIN_METHODS,
     METHODS,
@@ -792,6 +793,13 @@ def pending(planned: Sequence[PlannedRun], records: Iterable[Mapping[str, Any]])
     return [p for p in planned if (p.run.run_id, p.config_hash) not in done]
 
 
+def longest_first(todo: Sequence[PlannedRun]) -> List[PlannedRun]:
+    """For --jobs > 1: runs with refinement rounds (those with a base in BASE_OF; ~1.6x a base run on the CPU scale)
+    first, the shorter base runs after them, each group in plan order. Longest-first packing keeps every worker busy
+    to the end (plan order left one worker idle for minutes at the end of the CPU table)."""
+    return sorted(todo, key=lambda p: p.run.method not in BASE_OF)
+
+
 def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, Any]], int, bool]:
     """Train, evaluate and record every run not yet in settings.out. Returns (new records, errors, out of time)."""
     previous = read_records(settings.out)
@@ -802,6 +810,8 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
     env = {"git_commit": commit, "git_dirty": dirty, "card": card_name(), "host": platform.node(),
            "python": platform.python_version()}
     todo = pending(planned, previous)
+    if settings.jobs > 1:
+        todo = longest_first(todo)
     print(f"[sparse-view] {len(planned)} runs, {len(planned) - len(todo)} already in {settings.out}, "
           f"{len(todo)} to do; schedule {settings.schedule.resolved()}; card {env['card']}; commit {commit}", flush=True)
     if settings.dry_run:
