@@ -230,7 +230,7 @@ def test_harness_and_report_are_console_scripts_run_from_anywhere(tmp_path):
 
 def test_cpu_scale_plans_the_issue_table_with_two_seeds_for_plain_and_dualdiff3d(tmp_path, capsys):
     """--scale cpu: fern and flower, 3 views, the six rows, 2 seeds where the table averages, the torch rasterizer at
-    126x94, the paper's schedule shape at 1k iterations; an explicit flag still wins over the scale."""
+    126x94, the paper's schedule shape at 600 iterations; an explicit flag still wins over the scale."""
     root = tmp_path / "llff"
     for name in ("fern", "flower", "trex"):
         _scene(root, name)
@@ -245,9 +245,9 @@ def test_cpu_scale_plans_the_issue_table_with_two_seeds_for_plain_and_dualdiff3d
     # Two workers: every run with refinement rounds is started before the shorter base runs (longest first).
     with_rounds = [("-plain-" not in r and "-dropgaussian-s" not in r) for r in planned]
     assert with_rounds == sorted(with_rounds, reverse=True) and sum(with_rounds) == 10
-    assert "'iterations': 1000, 'plain_iterations': 500" in text and "'rounds': 15" in text
+    assert "'iterations': 600, 'plain_iterations': 300" in text and "'rounds': 15" in text
     command = text.split("fern-3v-dropgaussian-s0")[1].split("\n")[1]  # the line after the run's name
-    for flag in ("--pipeline.model.rasterizer_backend torch", "--pipeline.model.drop_rate_ramp 1000",
+    for flag in ("--pipeline.model.rasterizer_backend torch", "--pipeline.model.drop_rate_ramp 600",
                  "configs/dropgaussian.yaml", "--downscale_factor 32"):
         assert flag in command
     assert sv.main(["--scale", "cpu", "--data-root", str(root), "--out", str(out), "--scene-names", "trex",

@@ -256,11 +256,13 @@ CPU_TABLE = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d", "dualdiff3d-t
              "dropgaussian-dualdiff3d")
 """Rows of the CPU benchmark (issue 12): plain, Difix-mode, DualDiff3D validated on held-out and on training views,
 DropGaussian and DualDiff3D on DropGaussian."""
-CPU_ITERATIONS = 1000
+CPU_ITERATIONS = 600
+"""The CPU table's run length: the whole table (16 runs, two at a time) must fit 60 min on a 2-core machine. At 1,000
+iterations it took 65 min (2026-12-17, ac86f09), and the same runs went up to 1.7x slower on another day of this VM."""
 SCALES: Dict[str, Scale] = {
     "paper": Scale("the paper's: every scene, 3/6/9 views, 60k iterations, images_8 (504x378), the CUDA rasterizer"),
     "cpu": Scale(
-        "a 2-core CPU: fern and flower, 3 views, 1k iterations (the paper's shape: half plain, 15 rounds, 4 "
+        "a 2-core CPU: fern and flower, 3 views, 600 iterations (the paper's shape: half plain, 15 rounds, 4 "
         "validations a round), images_8 read at a quarter (126x94), the torch rasterizer, two runs at once",
         scene_names=("fern", "flower"),
         views=(3,),
