@@ -206,9 +206,9 @@ def main_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
     refiners = sorted({f"{label_of(r['method'], records)}: {r['refiner_mode']} refiner, weights {r['refiner_weights']}"
                        for r in records if r["method"] in methods and r.get("refiner_mode")})
     if refiners:
-        notes.append("refiner of the RRO runs: " + "; ".join(refiners) + " (weights 'default': the package default, "
-                     "a tiny random-weight refiner until trained DualDiff weights ship — then the RRO rows do not "
-                     "measure the method)")
+        notes.append("refiner of the RRO runs: " + "; ".join(refiners) + " (weights 'default': the package's shipped "
+                     "small DualDiff trained on a CPU, which docs/refiner.md measures below its own inputs; no Difix "
+                     "weights: these rows measure the loop with that refiner, not the paper's method)")
     for v in views:
         for m, cell in cells[v].items():
             notes.append(f"{v} views, {label_of(m, records)}: {len(cell.scenes)} scene(s) ({', '.join(cell.scenes)}) × "
