@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 import re
 import shutil
 import subprocess
@@ -22,6 +23,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from dualdiff3d_ns.refiner import DEFAULT_WEIGHTS_DIR
 from tests.conftest import BIN
 
 pytestmark = pytest.mark.slow
@@ -145,6 +147,27 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
         [ns_train, "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *LLFF_TINY,
          "--split.num-train-views", "30"], ["split.num_train_views=30"], [scene], prog="ns-train")
 
+    # --- refiner weights: loaded once at set-up (rro.check_refiner_at_setup), not first read at the first round
+    scene = _copy(sample, root, "refiner-weights")
+    weights = root / "refiner-truncated"
+    shutil.copytree(DEFAULT_WEIGHTS_DIR, weights)
+    tensors = weights / "model.safetensors"
+    tensors.write_bytes(tensors.read_bytes()[: tensors.stat().st_size // 2])
+    flag = "--pipeline.datamanager.rro.refiner-weights"
+    cases["truncated refiner weights"] = Case(
+        [dd_train, "sample-scene", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, flag, str(weights)],
+        ["refiner-truncated/model.safetensors: not a readable safetensors file"], [scene, weights])
+    cases["refiner weights file given for its folder"] = Case(
+        [dd_train, "sample-scene", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, flag, str(tensors)],
+        ["model.safetensors: this is one file of a weights folder; give the folder", "refiner-truncated"],
+        [scene, weights])
+    notes = root / "notes.pkl"
+    notes.write_bytes(pickle.dumps({"notes": Case(["x"], [], [])}))
+    cases["a .pkl that is not a Difix checkpoint"] = Case(
+        [dd_train, "sample-scene", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, flag, str(notes)],
+        ["notes.pkl: not a readable Difix training checkpoint (torch's weights-only reader refused it"],
+        [scene, notes])
+
     # --- the LPIPS backbone: neither cached nor convertible (offline) -> stopped at model set-up, not at the first eval
     scene = _copy(sample, root, "no-backbone")
     cases["LPIPS backbone missing"] = Case(
@@ -235,6 +258,7 @@ CASE_NAMES = [
     "num_random 0 (ns-train dualdiff3d)", "too many training views", "failing start reusing --timestamp",
     "refine --out is --input", "refine --out is --input spelled another way", "refine --out is --ref",
     "dualdiff3d-sample --num-views 1", "dualdiff3d-seed-weights from an empty folder", "LPIPS backbone missing",
+    "truncated refiner weights", "refiner weights file given for its folder", "a .pkl that is not a Difix checkpoint",
     "truncated --load-dir checkpoint", "--load-dir without checkpoints", "--load-step that is not in --load-dir",
 ]
 

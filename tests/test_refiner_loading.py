@@ -157,6 +157,30 @@ def test_wrong_paths_and_layouts_raise_one_clear_error(tmp_path, difix_folder):
         load_refiner(extra, device="cpu")
 
 
+class _Notes:
+    """A pickled Python object: what a .pkl that is not a weights file holds."""
+
+
+def test_damaged_files_and_a_file_for_its_folder_name_the_file(tmp_path, original, difix_folder):
+    """Issue 13: a truncated model.safetensors, a pickle that is not a weights file and a weights file given for its
+    folder each raise one RefinerWeightsError naming the path (no raw safetensors error, no torch advice)."""
+    folder = save_refiner(original, tmp_path / "ckpt")
+    weights = folder / "model.safetensors"
+    with pytest.raises(RefinerWeightsError, match="one file of a weights folder; give the folder .*ckpt$"):
+        load_refiner(weights, device="cpu")
+    with pytest.raises(RefinerWeightsError, match="one file of a weights folder; give the folder .*difix$"):
+        load_refiner(difix_folder / "unet" / "config.json", device="cpu")
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(RefinerWeightsError, match=r"ckpt/model.safetensors: not a readable safetensors file"):
+        load_refiner(folder, device="cpu")
+    import pickle
+
+    (tmp_path / "notes.pkl").write_bytes(pickle.dumps({"notes": _Notes()}))
+    with pytest.raises(RefinerWeightsError, match="notes.pkl: not a readable Difix training checkpoint") as err:
+        load_refiner(tmp_path / "notes.pkl", device="cpu")
+    assert "weights_only=False" not in str(err.value) and "\n" not in str(err.value)
+
+
 def test_offline_hub_id_fails_with_download_instructions():
     with pytest.raises(RefinerWeightsNotFoundError, match="hf download nvidia/difix_ref --local-dir"):
         load_refiner("nvidia/difix_ref", device="cpu", local_files_only=True)

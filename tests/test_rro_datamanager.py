@@ -107,6 +107,21 @@ def test_missing_refiner_weights_fail_at_setup_naming_the_field(tmp_path):
         _datamanager(refiner_weights=tmp_path / "no-such-weights")
 
 
+def test_unreadable_refiner_weights_fail_at_setup_unless_the_check_is_off(tmp_path):
+    from dualdiff3d_ns.refiner import RefinerWeightsError, save_refiner
+    from dualdiff3d_ns.refiner.testing import tiny_refiner
+
+    weights = save_refiner(tiny_refiner(), tmp_path / "tiny")
+    _datamanager(refiner_weights=weights)  # loads (and drops) the refiner
+    tensors = weights / "model.safetensors"
+    tensors.write_bytes(tensors.read_bytes()[:100])
+    with pytest.raises(RefinerWeightsError, match="tiny/model.safetensors: not a readable safetensors file"):
+        _datamanager(refiner_weights=weights)
+    dm = _datamanager(refiner_weights=weights, check_refiner_at_setup=False)  # then the first round finds out
+    with pytest.raises(RefinerWeightsError, match="not a readable safetensors file"):
+        dm._load_refiner(torch.device("cpu"))
+
+
 def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path):
     import tyro
     from nerfstudio.engine.trainer import TrainerConfig

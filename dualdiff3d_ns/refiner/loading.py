@@ -17,6 +17,7 @@ import contextlib
 import copy
 import json
 import os
+import pickle
 import re
 import warnings
 from pathlib import Path
@@ -126,8 +127,6 @@ def _is_our_checkpoint(path: Path) -> bool:
 
 
 def _load_ours(path: Path, device: torch.device, overrides: dict[str, Any]) -> DualDiffRefiner:
-    from safetensors.torch import load_file
-
     meta = json.loads((path / CONFIG_FILE).read_text())
     if meta.get("format_version", 0) > FORMAT_VERSION:
         raise RefinerWeightsError(f"{path / CONFIG_FILE}: format_version {meta['format_version']} is newer than "
@@ -136,7 +135,7 @@ def _load_ours(path: Path, device: torch.device, overrides: dict[str, Any]) -> D
         raise RefinerWeightsNotFoundError(f"{path}: missing {WEIGHTS_FILE} (expected {OUR_LAYOUT})")
     saved = DualDiffConfig.from_dict(meta.get("config", {}), source=str(path / CONFIG_FILE))
     config = saved.replace(**overrides) if overrides else saved
-    state = load_file(str(path / WEIGHTS_FILE))
+    state = _read_weights(path / WEIGHTS_FILE)
     has_appearance = any(k.startswith("appearance_unet.") for k in state)
     if config.mode == "difix":
         state = {k: v for k, v in state.items() if not k.startswith("appearance_unet.")}
@@ -211,7 +210,15 @@ def _read_weights(file: Path) -> dict[str, torch.Tensor]:
     try:
         return torch.load(file, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise RefinerWeightsError(f"{file}: not a readable torch weights file ({err})") from None
+        raise RefinerWeightsError(f"{file}: not a readable torch weights file ({_torch_load_reason(err)})") from None
+
+
+def _torch_load_reason(err: Exception) -> str:
+    """torch.load's error in a few words (its weights-only refusal is a paragraph advising an unsafe reload)."""
+    if isinstance(err, pickle.UnpicklingError) and "weights_only" in str(err):
+        return ("torch's weights-only reader refused it: not a torch file, or it holds Python objects besides tensors, "
+                "which weights files and Difix checkpoints never do")
+    return f"{type(err).__name__}: {str(err).strip().splitlines()[0][:200] if str(err).strip() else 'no detail'}"
 
 
 def _strip_prefix(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
@@ -401,7 +408,7 @@ def _load_difix_pkl(path: Path, device, overrides: dict, base_model: Path | None
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise RefinerWeightsError(f"{path}: not a readable Difix training checkpoint ({err})") from None
+        raise RefinerWeightsError(f"{path}: not a readable Difix training checkpoint ({_torch_load_reason(err)})") from None
     needed = ("state_dict_unet", "state_dict_vae", "rank_vae")
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in needed):
         keys = sorted(ckpt)[:8] if isinstance(ckpt, dict) else type(ckpt).__name__
@@ -527,6 +534,10 @@ def load_refiner(
         overrides.setdefault("size", "tiny")
         return build_refiner(DualDiffConfig.from_dict(overrides, source="load_refiner arguments"), device=device)
     resolved = _resolve(path, local_files_only, "refiner weights")
+    if resolved.is_file() and resolved.suffix in (".safetensors", ".json") and (
+            _is_our_checkpoint(resolved.parent) or _is_difix_folder(resolved.parent.parent)):
+        raise RefinerWeightsError(f"{resolved}: this is one file of a weights folder; give the folder "
+                                  f"{resolved.parent if _is_our_checkpoint(resolved.parent) else resolved.parent.parent}")
     if resolved.is_dir() and _is_our_checkpoint(resolved):
         return _load_ours(resolved, device, overrides)
     if resolved.is_dir() and not _is_difix_folder(resolved):

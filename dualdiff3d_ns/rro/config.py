@@ -97,6 +97,10 @@ class RROConfig:
     refiner_weights: Optional[Path] = None
     """Refiner checkpoint folder given to dualdiff3d_ns.refiner.load_refiner (None: its default). Referenced, never
     copied into scene checkpoints."""
+    check_refiner_at_setup: bool = True
+    """Load the refiner once on the CPU at set-up and drop it, so that unreadable or mismatched weights stop the run
+    before the first iteration instead of at the first round (costs one extra load: seconds for the default, up to a
+    minute and a few GB of RAM for Difix weights)."""
     refiner_mode: RefinerMode = "dualdiff"
     """Refiner: the two-branch DualDiff, or Difix-mode (the ablation with Difix's single-branch reference use)."""
     refiner: RefinerOptions = field(default_factory=RefinerOptions)

@@ -67,8 +67,10 @@ class RRODatamanager(FullImageDatamanager):
         rro = self.config.rro
         # Only a training run (test_mode "val") refines and validates; ns-eval ("test") just carries the pool.
         if test_mode == "val" and rro.enabled:
-            check_refiner_weights(rro)
             check_refiner_options(rro.refiner)
+            if rro.check_refiner_at_setup:
+                CONSOLE.log(f"[RRO] checking the refiner weights ({rro.refiner_weights or 'default weights'}) at set-up")
+            check_refiner_weights(rro)
             mode, validation = self._validation_views()
             self.rro_loop = RROLoop(rro, self.pool, self._loop_train_views(), validation, mode, self._load_refiner)
 

@@ -28,11 +28,14 @@ def check_refiner_options(options: RefinerOptions) -> None:
 
 
 def check_refiner_weights(config: RROConfig) -> None:
-    """Fail at set-up on rro.refiner_weights that is neither a local path nor (the loader's rule) a hub id."""
+    """Fail at set-up on rro.refiner_weights that is neither a local path nor (the loader's rule) a hub id; with
+    rro.check_refiner_at_setup, also on weights that do not load (the loader's error names the file)."""
     weights = config.refiner_weights
     if weights is not None and not Path(weights).expanduser().exists() and not looks_like_hub_id(weights):
         raise RROConfigError(f"rro.refiner_weights: {weights} does not exist (give a refiner checkpoint folder, a "
                              "Difix folder or .pkl, or a Hugging Face id such as nvidia/difix_ref)")
+    if config.check_refiner_at_setup:
+        make_refiner(config, "cpu")  # every file read and fitted to its layout, then dropped; the round loads it again
 
 
 def make_refiner(config: RROConfig, device: Union[torch.device, str]) -> Refiner:
