@@ -197,7 +197,8 @@ class DualDiff3DModel(SplatfactoModel):
             ensure_backbone("alexnet" if net == "alex" else "vgg16")
             from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
-            metric = LearnedPerceptualImagePatchSimilarity(net_type=net, normalize=True)
+            with torch.random.fork_rng(devices=[]):  # its random init (then overwritten) must not shift training's
+                metric = LearnedPerceptualImagePatchSimilarity(net_type=net, normalize=True)  # draws: exact resume
             self._perceptual[net] = metric.to(self.device).eval()
         return self._perceptual[net]
 
@@ -211,7 +212,8 @@ class DualDiff3DModel(SplatfactoModel):
             ensure_backbone("alexnet")
             import lpips
 
-            net = lpips.LPIPS(net="alex", verbose=False).to(self.device).eval()
+            with torch.random.fork_rng(devices=[]):  # as above: built on first use, at a step a resume cannot know
+                net = lpips.LPIPS(net="alex", verbose=False).to(self.device).eval()
             for p in net.parameters():
                 p.requires_grad_(False)
             self._perceptual["loss_alex"] = net
@@ -220,6 +222,22 @@ class DualDiff3DModel(SplatfactoModel):
     @property
     def device(self) -> torch.device:
         return self.gauss_params["means"].device
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_extra_state(self) -> Dict[str, object]:
+        """In every checkpoint (``_model._extra_state``): gsplat's densification statistics, so that a resumed run
+        grows and prunes exactly as the uninterrupted one would (splatfacto restarts them from zero)."""
+        return {"strategy_state": dict(self.strategy_state)}
+
+    def set_extra_state(self, state: Dict[str, object]) -> None:
+        device = self.gauss_params["means"].device
+        self.strategy_state = {k: v.to(device) if isinstance(v, torch.Tensor) else v
+                               for k, v in state["strategy_state"].items()}
+
+    def load_state_dict(self, state_dict, **kwargs):  # type: ignore[override]
+        if "_extra_state" not in state_dict:  # a checkpoint written before the model saved its strategy state
+            state_dict = {**state_dict, "_extra_state": self.get_extra_state()}
+        return super().load_state_dict(state_dict, **kwargs)
 
     # ------------------------------------------------------------------ training hooks
     def get_training_callbacks(self, training_callback_attributes):

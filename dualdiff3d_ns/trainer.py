@@ -10,9 +10,14 @@ two differences at the edges of a run and none in training itself:
   that no longer describes them.
 - SIGTERM or Ctrl-C (SIGINT) during training: the iteration in progress finishes, a checkpoint of the last
   finished iteration is written, and the run ends with one line naming it and the --load-dir to resume with (a
-  second Ctrl-C stops at once, as before).
+  second Ctrl-C stops at once, as before). A refinement round skipped for running out of memory or a non-finite
+  refinement (RROLoop.checkpoint_request) also gets a checkpoint of its iteration; training goes on.
 - ``--load-dir`` / ``--load-checkpoint``: a missing, unreadable or foreign checkpoint is one line naming the file
   (nerfstudio asserts, or fails deep inside torch.load / load_state_dict with a traceback).
+- checkpoints are written atomically (a process killed while saving leaves the previous checkpoint, never a
+  truncated newest one) and also hold what nerfstudio leaves out and a resumed run needs to continue exactly as an
+  uninterrupted run of the same seed would (`RESUME_KEY`: the random generators and the order in which the
+  datamanager draws the next training and eval images; the model saves its densification statistics itself).
 
 The methods' TrainerConfig names this Trainer as its ``_target``; config.yml stores that class, and ns-eval,
 ns-viewer and ``ns-train --load-config`` read it back like any TrainerConfig (they build only the pipeline).
@@ -21,66 +26,73 @@ ns-viewer and ``ns-train --load-config`` read it back like any TrainerConfig (th
 from __future__ import annotations
 
 import os
-import re
+import random
 import signal
 import threading
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Dict, Literal, Type
 
+import numpy as np
 import torch
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, first_line, read_checkpoint
 from dualdiff3d_ns.errors import DualDiff3DError, one_line_errors
 from dualdiff3d_ns.rro.datamanager import RRODatamanager
 
 CONFIG_FILE = "config.yml"
-CHECKPOINT_NAME = re.compile(r"step-(\d+)\.ckpt")
-"""nerfstudio's checkpoint file names (Trainer.save_checkpoint)."""
-CHECKPOINT_KEYS = ("step", "pipeline", "optimizers", "scalers")
-"""What a nerfstudio checkpoint holds (Trainer.save_checkpoint)."""
+RESUME_KEY = "resume"
+"""Our addition to a checkpoint: the state an exact resume needs beyond nerfstudio's (see resume_state)."""
 
 
 class TrainingInterrupted(DualDiff3DError):
     """SIGTERM / SIGINT stopped training; the message names the checkpoint written and how to resume."""
 
 
-class CheckpointError(DualDiff3DError, ValueError):
-    """--load-dir / --load-checkpoint names no usable checkpoint; the message names the file."""
-
-
-def checkpoint_path(load_dir: Path, load_step: Any) -> Path:
-    """The checkpoint --load-dir [--load-step] means (nerfstudio: the latest step-N.ckpt), checked to exist."""
-    load_dir = Path(load_dir)
-    if not load_dir.is_dir():
-        raise CheckpointError(f"--load-dir {load_dir}: no such folder")
-    steps = sorted(int(m.group(1)) for name in os.listdir(load_dir) if (m := CHECKPOINT_NAME.fullmatch(name)))
-    if not steps:
-        raise CheckpointError(f"--load-dir {load_dir}: no step-NNNNNNNNN.ckpt checkpoint in it")
-    step = steps[-1] if load_step is None else int(load_step)
-    path = load_dir / f"step-{step:09d}.ckpt"
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint (steps there: {', '.join(map(str, steps[-5:]))})")
-    return path
-
-
-def read_checkpoint(path: Path) -> Dict[str, Any]:
-    """torch.load as nerfstudio calls it, with a one-line error naming the file when it is not a checkpoint."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    try:
-        state = torch.load(path, map_location="cpu")
-    except Exception as err:  # noqa: BLE001 - torch raises many types for a truncated or foreign file
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {first})") from err
-    missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
-    if missing:
-        raise CheckpointError(f"{path}: not a nerfstudio checkpoint (no {', '.join(missing)})")
+def resume_state(datamanager: Any) -> Dict[str, Any]:
+    """What nerfstudio's checkpoint leaves out and an exact resume needs, as plain types (weights-only loadable):
+    torch's (and CUDA's) random state - densification splits and DropGaussian draw from it -, Python's and numpy's
+    global random state (eval image picks), and the datamanager's queue of unseen training / eval images with the
+    generator that shuffles the next epoch (nerfstudio's FullImageDatamanager)."""
+    np_state = np.random.get_state()
+    state: Dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *map(float, np_state[2:])],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    for name in ("train_unseen_cameras", "eval_unseen_cameras"):
+        if isinstance(getattr(datamanager, name, None), list):
+            state[name] = [int(i) for i in getattr(datamanager, name)]
+    if isinstance(getattr(datamanager, "random_generator", None), random.Random):
+        state["camera_generator"] = datamanager.random_generator.getstate()
     return state
+
+
+def restore_resume_state(datamanager: Any, state: Dict[str, Any]) -> None:
+    """The inverse of resume_state, after everything of set-up that draws random numbers has run."""
+    torch.set_rng_state(state["torch"])
+    random.setstate(_tuples(state["python"]))
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), int(pos), int(has_gauss), float(cached)))
+    if "cuda" in state and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for name in ("train_unseen_cameras", "eval_unseen_cameras"):
+        if name in state and hasattr(datamanager, name):
+            setattr(datamanager, name, list(state[name]))
+    if "camera_generator" in state:
+        if not isinstance(getattr(datamanager, "random_generator", None), random.Random):
+            datamanager.random_generator = random.Random()
+        datamanager.random_generator.setstate(_tuples(state["camera_generator"]))
+
+
+def _tuples(value: Any) -> Any:
+    """random.getstate()'s nested tuples, which a checkpoint round trip may turn into lists."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
 @dataclass
@@ -134,7 +146,14 @@ class DualDiff3DTrainer(Trainer):
 
     def _stop_if_signalled(self, step: int) -> None:
         """First BEFORE_TRAIN_ITERATION callback: after a stop signal, checkpoint the last finished iteration (all
-        of its callbacks ran) and end the run before anything of `step` happens."""
+        of its callbacks ran) and end the run before anything of `step` happens; after a skipped refinement round,
+        checkpoint that round's iteration and go on."""
+        loop = getattr(self.pipeline.datamanager, "rro_loop", None)
+        if getattr(loop, "checkpoint_request", None) and step - 1 >= self._start_step:
+            self.save_checkpoint(step - 1)
+            CONSOLE.print(f"[bold yellow][RRO] {loop.checkpoint_request}: saved "
+                          f"{self.checkpoint_dir / f'step-{step - 1:09d}.ckpt'}; training goes on")
+            loop.checkpoint_request = None
         if getattr(self, "_stop_signal", None) is None:
             return
         last = step - 1
@@ -165,10 +184,34 @@ class DualDiff3DTrainer(Trainer):
         except (RuntimeError, KeyError, ValueError) as err:
             if isinstance(err, DualDiff3DError):
                 raise
-            first = (str(err).strip().splitlines() or [type(err).__name__])[0][:240]
-            raise CheckpointError(f"{path}: does not fit this method's model ({type(err).__name__}: {first})") from err
+            raise CheckpointError(f"{path}: does not fit this method's model ({type(err).__name__}: "
+                                  f"{first_line(err, 240)})") from err
+        if RESUME_KEY in state:  # checkpoints of nerfstudio's own Trainer (or older ones of ours) lack it
+            restore_resume_state(self.pipeline.datamanager, state[RESUME_KEY])
         self._start_step = state["step"] + 1
         CONSOLE.print(f"Done loading Nerfstudio checkpoint from {path}")
+
+    def save_checkpoint(self, step: int) -> None:
+        # nerfstudio 1.1.5's Trainer.save_checkpoint (same file name and entries, same pruning of older ones) plus
+        # RESUME_KEY, written to a temporary file first and renamed: a kill while saving leaves the last checkpoint.
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
+        pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
+        state = {
+            "step": step,
+            "pipeline": pipeline.state_dict(),
+            "optimizers": {k: v.state_dict() for k, v in self.optimizers.optimizers.items()},
+            "schedulers": {k: v.state_dict() for k, v in self.optimizers.schedulers.items()},
+            "scalers": self.grad_scaler.state_dict(),
+            RESUME_KEY: resume_state(pipeline.datamanager),
+        }
+        partial = path.with_name(f".{path.name}.partial")
+        torch.save(state, partial)
+        os.replace(partial, path)
+        if self.config.save_only_latest_checkpoint:
+            for old in self.checkpoint_dir.glob("*.ckpt"):
+                if old != path:
+                    old.unlink()
 
     def _after_train(self) -> None:
         # nerfstudio 1.1.5's Trainer.train ends with _after_train, which saves the final checkpoint and then runs the

@@ -115,11 +115,12 @@ def test_training_state_drops_a_truncated_checkpoint(tmp_path):
     models = tmp_path / "run" / "nerfstudio_models"
     models.mkdir(parents=True)
     assert sv.training_state(tmp_path / "run", 99) == ("fresh", None)
-    torch.save({"step": 39}, models / "step-000000039.ckpt")
+    entries = {"pipeline": {}, "optimizers": {}, "scalers": {}}  # what every nerfstudio checkpoint holds
+    torch.save({"step": 39, **entries}, models / "step-000000039.ckpt")
     (models / "step-000000059.ckpt").write_bytes(b"PK\x03\x04 truncated by a killed command")
     assert sv.training_state(tmp_path / "run", 99) == ("resume", 39)
     assert not (models / "step-000000059.ckpt").exists()
-    torch.save({"step": 99}, models / "step-000000099.ckpt")
+    torch.save({"step": 99, **entries}, models / "step-000000099.ckpt")
     (tmp_path / "run" / "config.yml").write_text("")
     assert sv.training_state(tmp_path / "run", 99) == ("done", None)
 

@@ -224,6 +224,8 @@ def test_a_faulty_refiner_skips_the_round_and_leaves_scene_and_pool_intact(refin
     assert len(loop.pool) == 1 and torch.equal(loop.pool.state_dict()["images"][0], pool_before["images"][0])
     assert all(torch.equal(params_before[k], v.detach()) for k, v in model.gauss_params.items())
     assert model.training and not loop.monitor.watching  # nothing new to validate against
+    # The trainer writes a checkpoint of this iteration before the next one (and clears the request).
+    assert loop.checkpoint_request.startswith("round 1 at step 0 skipped (")
     loop.before_iteration(10, model, optimizers)  # training goes on
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dualdiff3d_ns.trainer import CheckpointError, checkpoint_path, read_checkpoint
+from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
 
 
 def _ckpt(folder, step, **state):

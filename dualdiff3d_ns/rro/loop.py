@@ -114,6 +114,10 @@ class RROLoop:
         self.best = RollbackCache(storage_device=self.cache.storage_device)
         self._refiner_factory = refiner_factory
         self._refiner: Optional[Refiner] = None  # built by the factory at the first round (GPU memory until then)
+        self.checkpoint_request: Optional[str] = None
+        """Why the trainer should write a checkpoint before the next iteration (a round skipped for OOM / NaN: the
+        device is near its limit; what is trained so far is saved before anything else can fail). The trainer
+        clears it once saved."""
         self.schedule: Optional[RROSchedule] = None
         self.log_path: Optional[Path] = None
         self._bound_step: Optional[int] = None
@@ -290,16 +294,11 @@ class RROLoop:
                       "kept": "best" if keep_best else "final", "views": self.validation_mode}
         self._log({"event": "final_guard", **self.guard})
         writer.put_scalar(name="RRO/final_guard_kept_best", scalar=float(keep_best), step=step)
-        if keep_best:
-            CONSOLE.print(
-                f"[bold yellow][RRO] final guard: the last scene validates at {value:.2f} dB, the one of step "
-                f"{best['step']} at {self.best_psnr:.2f} dB ({self.validation_mode} views) -> kept step {best['step']}'s"
-            )
-        else:
-            CONSOLE.print(
-                f"[bold][RRO] final guard: the last scene validates at {value:.2f} dB >= the best earlier "
-                f"{self.best_psnr:.2f} dB (step {best['step']}, {self.validation_mode} views) -> kept"
-            )
+        kept, style = (f"step {best['step']}'s", "bold yellow") if keep_best else ("the last", "bold")
+        CONSOLE.print(
+            f"[{style}][RRO] final guard: the last scene validates at {value:.2f} dB, the best earlier one (step "
+            f"{best['step']}) at {self.best_psnr:.2f} dB ({self.validation_mode} views) -> kept {kept}"
+        )
         return self.guard
 
     # ------------------------------------------------------------------ one refinement round
@@ -321,6 +320,7 @@ class RROLoop:
             if torch.cuda.is_available():
                 torch.cuda.empty_cache()
             warnings.warn(f"[RRO] round {round_idx} at step {step} skipped: {err}")
+            self.checkpoint_request = f"round {round_idx + 1} at step {step} {status}"
         self.pseudo_active = len(self.pool) > 0
         self.monitor.start_round(self.baseline_psnr, watch=accepted > 0)
         seconds = time.perf_counter() - t0

@@ -32,7 +32,6 @@ import json
 import math
 import os
 import platform
-import re
 import shutil
 import signal
 import subprocess
@@ -45,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
+from dualdiff3d_ns import checkpoints
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.config_fields import get_field, has_field
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
@@ -230,7 +230,7 @@ CPU_MODEL = {
 }
 """3DGS settings of the CPU scale (the refiner triplets' recipe, docs/refiner.md, with densification stopped earlier):
 the pure-torch rasterizer, full resolution from the start, 3,000 random initial Gaussians, densification every 50
-iterations from 100 to 300, which holds fern at about 4.5k Gaussians (measured 2026-12-17: plain fern 16.67 dB in
+iterations from 100 to 300, which holds fern at about 4.5k Gaussians (measured 2026-12-17 at 1,000 iterations: plain fern 16.67 dB in
 7.7 min beside a second run; densifying to 500 with a doubled gradient threshold grew 15.5k Gaussians at 0.8 s a step)."""
 
 
@@ -491,22 +491,17 @@ def train_command(planned: PlannedRun, settings: Settings, resume_from: Optional
 
 
 def checkpoint_steps(run_dir: Path) -> List[int]:
-    steps = []
-    for ckpt in (run_dir / "nerfstudio_models").glob("step-*.ckpt"):
-        match = re.fullmatch(r"step-(\d+)\.ckpt", ckpt.name)
-        if match:
-            steps.append(int(match.group(1)))
-    return sorted(steps)
+    """The steps checkpointed in a run folder (the trainer's rule for nerfstudio's step-N.ckpt names)."""
+    return checkpoints.checkpoint_steps(run_dir / "nerfstudio_models")
 
 
 def _loadable(ckpt: Path) -> bool:
-    """A checkpoint written completely (a command killed mid-save leaves a truncated file)."""
+    """A checkpoint written completely (nerfstudio's own Trainer, e.g. splatfacto's rows, writes in place: a command
+    killed mid-save leaves a truncated file; ours write atomically)."""
     try:
-        import torch
-
-        torch.load(ckpt, map_location="cpu", weights_only=False)
+        checkpoints.read_checkpoint(ckpt)
         return True
-    except Exception:  # noqa: BLE001 - any failure to read it means it cannot be resumed from
+    except checkpoints.CheckpointError:
         return False
 
 

@@ -1,0 +1,65 @@
+"""nerfstudio checkpoint files (``nerfstudio_models/step-N.ckpt``): which steps a folder holds, which file
+``--load-dir [--load-step]`` means, and reading one with a one-line error naming the file. Used by the trainer
+(``--load-dir``) and the benchmark harness (resuming its runs)."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Any, Dict, List
+
+import torch
+
+from dualdiff3d_ns.errors import DualDiff3DError
+
+CHECKPOINT_NAME = re.compile(r"step-(\d+)\.ckpt")
+"""nerfstudio's checkpoint file names (Trainer.save_checkpoint)."""
+CHECKPOINT_KEYS = ("step", "pipeline", "optimizers", "scalers")
+"""What a nerfstudio checkpoint holds (Trainer.save_checkpoint)."""
+
+class CheckpointError(DualDiff3DError, ValueError):
+    """--load-dir / --load-checkpoint names no usable checkpoint; the message names the file."""
+
+
+def checkpoint_steps(folder: Path) -> List[int]:
+    """The steps of the step-N.ckpt files in a checkpoint folder (nerfstudio_models/), sorted; [] if none or no folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(int(m.group(1)) for name in os.listdir(folder) if (m := CHECKPOINT_NAME.fullmatch(name)))
+
+
+def checkpoint_path(load_dir: Path, load_step: Any) -> Path:
+    """The checkpoint --load-dir [--load-step] means (nerfstudio: the latest step-N.ckpt), checked to exist."""
+    load_dir = Path(load_dir)
+    if not load_dir.is_dir():
+        raise CheckpointError(f"--load-dir {load_dir}: no such folder")
+    steps = checkpoint_steps(load_dir)
+    if not steps:
+        raise CheckpointError(f"--load-dir {load_dir}: no step-NNNNNNNNN.ckpt checkpoint in it")
+    step = steps[-1] if load_step is None else int(load_step)
+    path = load_dir / f"step-{step:09d}.ckpt"
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint (steps there: {', '.join(map(str, steps[-5:]))})")
+    return path
+
+
+def first_line(err: BaseException, limit: int = 200) -> str:
+    """An exception's first line (or its type's name), for one-line messages."""
+    return (str(err).strip().splitlines() or [type(err).__name__])[0][:limit]
+
+
+def read_checkpoint(path: Path) -> Dict[str, Any]:
+    """torch.load as nerfstudio calls it, with a one-line error naming the file when it is not a checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - torch raises many types for a truncated or foreign file
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(err).__name__}: {first_line(err)})") from err
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a nerfstudio checkpoint (no {', '.join(missing)})")
+    return state
