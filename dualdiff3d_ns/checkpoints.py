@@ -11,7 +11,7 @@ from typing import Any, Dict, List
 
 import torch
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, first_line
 
 CHECKPOINT_NAME = re.compile(r"step-(\d+)\.ckpt")
 """nerfstudio's checkpoint file names (Trainer.save_checkpoint)."""
@@ -43,11 +43,6 @@ def checkpoint_path(load_dir: Path, load_step: Any) -> Path:
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint (steps there: {', '.join(map(str, steps[-5:]))})")
     return path
-
-
-def first_line(err: BaseException, limit: int = 200) -> str:
-    """An exception's first line (or its type's name), for one-line messages."""
-    return (str(err).strip().splitlines() or [type(err).__name__])[0][:limit]
 
 
 def read_checkpoint(path: Path) -> Dict[str, Any]:

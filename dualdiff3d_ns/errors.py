@@ -25,6 +25,11 @@ class DualDiff3DError(Exception):
     """Root of every dualdiff3d-ns error: the message names the file, field or value and what to do."""
 
 
+def first_line(err: BaseException, limit: int = 200) -> str:
+    """An exception's first line (or its type's name), for one-line messages."""
+    return (str(err).strip().splitlines() or [type(err).__name__])[0][:limit]
+
+
 def debug_wanted() -> bool:
     """Whether DUALDIFF3D_DEBUG asks for tracebacks."""
     return os.environ.get(DEBUG_ENV, "").strip() not in ("", "0", "false", "no")

@@ -39,8 +39,8 @@ from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, first_line, read_checkpoint
-from dualdiff3d_ns.errors import DualDiff3DError, one_line_errors
+from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
+from dualdiff3d_ns.errors import DualDiff3DError, first_line, one_line_errors
 from dualdiff3d_ns.rro.datamanager import RRODatamanager
 
 CONFIG_FILE = "config.yml"

@@ -25,7 +25,7 @@ from typing import Any
 
 import torch
 
-from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.errors import DualDiff3DError, first_line
 from dualdiff3d_ns.torch_utils import default_device
 from .config import DualDiffConfig
 from .model import PROMPT_TOKENS, DualDiffRefiner
@@ -218,7 +218,7 @@ def _torch_load_reason(err: Exception) -> str:
     if isinstance(err, pickle.UnpicklingError) and "weights_only" in str(err):
         return ("torch's weights-only reader refused it: not a torch file, or it holds Python objects besides tensors, "
                 "which weights files and Difix checkpoints never do")
-    return f"{type(err).__name__}: {str(err).strip().splitlines()[0][:200] if str(err).strip() else 'no detail'}"
+    return f"{type(err).__name__}: {first_line(err) if str(err).strip() else 'no detail'}"
 
 
 def _strip_prefix(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
@@ -534,10 +534,11 @@ def load_refiner(
         overrides.setdefault("size", "tiny")
         return build_refiner(DualDiffConfig.from_dict(overrides, source="load_refiner arguments"), device=device)
     resolved = _resolve(path, local_files_only, "refiner weights")
-    if resolved.is_file() and resolved.suffix in (".safetensors", ".json") and (
-            _is_our_checkpoint(resolved.parent) or _is_difix_folder(resolved.parent.parent)):
-        raise RefinerWeightsError(f"{resolved}: this is one file of a weights folder; give the folder "
-                                  f"{resolved.parent if _is_our_checkpoint(resolved.parent) else resolved.parent.parent}")
+    if resolved.is_file() and resolved.suffix in (".safetensors", ".json"):
+        folder = next((f for f in (resolved.parent, resolved.parent.parent)
+                       if _is_our_checkpoint(f) or _is_difix_folder(f)), None)
+        if folder is not None:
+            raise RefinerWeightsError(f"{resolved}: this is one file of a weights folder; give the folder {folder}")
     if resolved.is_dir() and _is_our_checkpoint(resolved):
         return _load_ours(resolved, device, overrides)
     if resolved.is_dir() and not _is_difix_folder(resolved):
