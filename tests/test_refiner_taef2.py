@@ -87,6 +87,33 @@ def test_untrained_refiner_is_the_pretrained_autoencoder(tmp_path):
     torch.testing.assert_close(refined[:, 1], plain, atol=2e-5, rtol=0)
 
 
+def test_image_residual_refiner_starts_as_the_identity_and_adds_what_the_step_changed(tmp_path):
+    """image_residual: x + D(x0) − D(z). Untrained (zero UNet outputs, no noise) the refiner returns its input, not
+    the autoencoder's reconstruction; trained, the change is exactly the decoded step minus the decoded input."""
+    from dualdiff3d_ns.refiner.train.forward import refine_for_training
+
+    refiner = _taef2_refiner(tmp_path, noise_strength=0.0, image_residual=True)
+    views, refs = torch.rand(2, 3, 24, 40, generator=_gen(1)), torch.rand(2, 3, 24, 40, generator=_gen(2))
+    refined = refiner.refine(views, refs, num_samples=2, generator=_gen())
+    torch.testing.assert_close(refined, views[:, None].expand_as(refined), atol=1e-6, rtol=0)
+    torch.testing.assert_close(refine_for_training(refiner, views, refs, _gen()), views, atol=1e-6, rtol=0)
+
+    with torch.no_grad():  # a UNet that does something
+        refiner.structure_unet.conv_out.weight.normal_(0, 0.05, generator=_gen(3))
+    changed = refiner.refine(views, refs, num_samples=1, generator=_gen())[:, 0]
+    plain = _taef2_refiner(tmp_path, noise_strength=0.0)
+    plain.load_state_dict(refiner.state_dict())
+    with torch.no_grad():
+        stepped = plain.refine(views, refs, num_samples=1, generator=_gen())[:, 0] * 2 - 1  # D(x0), clamped
+        posterior, skips = plain.vae.encode(views * 2 - 1)
+        reconstructed = plain.vae.decode(posterior.mode(), skips)  # D(z)
+    assert (changed - views).abs().max() > 1e-3
+    expected = ((views * 2 - 1 + stepped - reconstructed).clamp(-1, 1) + 1) / 2
+    inside = (stepped.abs() < 0.999).all(1, keepdim=True).expand_as(views)  # where D(x0) was not clamped
+    torch.testing.assert_close(changed[inside], expected[inside], atol=1e-4, rtol=0)
+    torch.testing.assert_close(refine_for_training(refiner, views, refs, _gen()), changed, atol=1e-5, rtol=0)
+
+
 def test_taef2_refiner_is_deterministic_and_round_trips_through_our_checkpoint(tmp_path):
     refiner = _taef2_refiner(tmp_path)
     with torch.no_grad():  # make the skips and UNets do something

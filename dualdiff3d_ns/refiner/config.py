@@ -212,6 +212,11 @@ class DualDiffConfig:
     """The one step as x0 = x_t − √((1−ᾱ_t)/ᾱ_t)·ε_θ (a skip-connected step: a UNet that predicts ε = 0 returns its
     input latent) instead of DDPM's x0 = (x_t − √(1−ᾱ_t)·ε_θ)/√ᾱ_t. For from-scratch UNets on a pretrained
     autoencoder (size "taef2"): with zero-initialised UNet outputs the untrained refiner is the autoencoder itself."""
+    image_residual: bool = False
+    """Return the input plus what the one step changed in image space: x + D(x0) − D(z), with z the encoded input
+    latent (no noise) decoded through the same decoder and skips. With latent_skip, zero UNet outputs and
+    noise_strength 0 the untrained refiner returns its input unchanged, so an autoencoder that costs PSNR
+    (TAEF2: −0.1…−0.3 dB on LLFF renders) no longer bounds the refiner; costs one more decoder pass per image."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -42,6 +42,8 @@ def refine_for_training(
     else:
         eps = refiner._structure_eps(latents, "self")
     decoded = refiner.decode_step(eps, latents, skips)
+    if refiner.config.image_residual:
+        decoded = decoded.float() + refiner.residual_base(x, posterior, skips, 1)
     return refiner._to_images(decoded, size, out_hw)
 
 

@@ -56,6 +56,10 @@ class RefinerTrainConfig:
     autoencoder_weights: Optional[Path] = None
     """size "taef2" from scratch: folder holding taef2_encoder.pth and taef2_decoder.pth (madebyollin/taesd, MIT),
     loaded strictly into the frozen encoder and the decoder's base weights."""
+    image_residual: Optional[bool] = None
+    """Set the refiner's `image_residual` (output = input + what the step changed in image space; with the
+    untrained TAEF2 layout the refiner is then the identity, not the autoencoder); None = keep the loaded
+    checkpoint's value (False from scratch)."""
     stage: Literal["refiner", "autoencoder"] = "refiner"
     """"refiner": the paper's training (UNets, decoder LoRA + skips; encoder frozen). "autoencoder": the VAE alone
     as an image autoencoder (encoder + decoder base, no skips) on the triplets' ground truth and renders, then its
@@ -262,6 +266,8 @@ class RefinerTrainer:
         common = dict(device=self.device, mode=cfg.mode, merge_lora=False, dtype="float32", cuda_graph=False)
         if resume is not None:
             return load_refiner(resume / REFINER_DIR, **common)
+        if cfg.image_residual is not None:
+            common["image_residual"] = cfg.image_residual
         if cfg.init_weights is not None:
             return load_refiner(cfg.init_weights, base_model=cfg.base_model, **common)
         # On the pretrained TAEF2 autoencoder the step is skip-connected: zero UNet outputs = the autoencoder itself.
