@@ -88,16 +88,17 @@ def test_untrained_refiner_is_the_pretrained_autoencoder(tmp_path):
 
 
 def test_image_residual_refiner_starts_as_the_identity_and_adds_what_the_step_changed(tmp_path):
-    """image_residual: x + D(x0) − D(z). Untrained (zero UNet outputs, no noise) the refiner returns its input, not
-    the autoencoder's reconstruction; trained, the change is exactly the decoded step minus the decoded input."""
+    """image_residual: x + D(x0) − D(x_t). Untrained (zero UNet outputs) the refiner returns its input at any noise
+    strength, not the autoencoder's reconstruction; trained, the change is the decoded step minus the decoded input."""
     from dualdiff3d_ns.refiner.train.forward import refine_for_training
 
-    refiner = _taef2_refiner(tmp_path, noise_strength=0.0, image_residual=True)
+    refiner = _taef2_refiner(tmp_path, noise_strength=0.5, image_residual=True)
     views, refs = torch.rand(2, 3, 24, 40, generator=_gen(1)), torch.rand(2, 3, 24, 40, generator=_gen(2))
     refined = refiner.refine(views, refs, num_samples=2, generator=_gen())
     torch.testing.assert_close(refined, views[:, None].expand_as(refined), atol=1e-6, rtol=0)
     torch.testing.assert_close(refine_for_training(refiner, views, refs, _gen()), views, atol=1e-6, rtol=0)
 
+    refiner.config = refiner.config.replace(noise_strength=0.0)  # x_t = z: D(x_t) is the decoded input
     with torch.no_grad():  # a UNet that does something
         refiner.structure_unet.conv_out.weight.normal_(0, 0.05, generator=_gen(3))
     changed = refiner.refine(views, refs, num_samples=1, generator=_gen())[:, 0]

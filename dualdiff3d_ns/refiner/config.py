@@ -213,10 +213,11 @@ class DualDiffConfig:
     input latent) instead of DDPM's x0 = (x_t − √(1−ᾱ_t)·ε_θ)/√ᾱ_t. For from-scratch UNets on a pretrained
     autoencoder (size "taef2"): with zero-initialised UNet outputs the untrained refiner is the autoencoder itself."""
     image_residual: bool = False
-    """Return the input plus what the one step changed in image space: x + D(x0) − D(z), with z the encoded input
-    latent (no noise) decoded through the same decoder and skips. With latent_skip, zero UNet outputs and
-    noise_strength 0 the untrained refiner returns its input unchanged, so an autoencoder that costs PSNR
-    (TAEF2: −0.1…−0.3 dB on LLFF renders) no longer bounds the refiner; costs one more decoder pass per image."""
+    """Return the input plus what the UNet's ε changed in image space: x + D(x0) − D(x_t), with x_t the step's
+    (noised) input latent decoded through the same decoder and skips. With latent_skip and zero UNet outputs the
+    untrained refiner returns its input unchanged at any noise_strength, so an autoencoder that costs PSNR (TAEF2:
+    −0.1…−0.3 dB on LLFF renders) no longer bounds the refiner, and the K samples differ only where the UNet
+    responds to the noise. Costs one more decoder pass per sample."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

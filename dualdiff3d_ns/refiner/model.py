@@ -198,12 +198,12 @@ class DualDiffRefiner(nn.Module):
         x0 = x0 / self.vae.scaling_factor + self.vae.shift_factor
         return self.vae.decode(self._memory_format(x0.to(self.dtype)), skips)
 
-    def residual_base(self, x: torch.Tensor, posterior, skips, num_samples: int) -> torch.Tensor:
-        """`config.image_residual`: x − D(z) per image (z = the input's scaled posterior mode, decoded by the same
-        one-step path with ε = 0), repeated for its K samples; added to the decoded step it gives x + D(x0) − D(z)."""
-        latents = self._scale(posterior.mode().float())
-        base = x.float() - self.decode_step(torch.zeros_like(latents), latents, skips).float()
-        return base.repeat_interleave(num_samples, dim=0) if num_samples > 1 else base
+    def residual_base(self, x: torch.Tensor, latents: torch.Tensor, skips) -> torch.Tensor:
+        """`config.image_residual`: x − D(x_t) for the K noised latents x_t of each image (decoded by the same one-step
+        path with ε = 0); added to the decoded step it gives x + D(x0) − D(x_t), what the UNet's ε changed."""
+        num_samples = latents.shape[0] // x.shape[0]
+        x = x.float().repeat_interleave(num_samples, dim=0) if num_samples > 1 else x.float()
+        return x - self.decode_step(torch.zeros_like(latents), latents, skips).float()
 
     def sample_latents(self, posterior, num_samples: int, generator=None) -> torch.Tensor:
         """K scaled posterior samples per image, sample-major within an image: (B * K, c, h, w) in fp32."""
@@ -320,7 +320,7 @@ class DualDiffRefiner(nn.Module):
                 eps = self._structure_eps(latents, "self")
             decoded = self.decode_step(eps, latents, skips)
             if self.config.image_residual:
-                decoded = decoded.float() + self.residual_base(x, posterior, skips, num_samples)
+                decoded = decoded.float() + self.residual_base(x, latents, skips)
         images = self._to_images(decoded, size, out_hw)
         return images.view(batch, num_samples, *images.shape[1:]).to(rendered.device)
 

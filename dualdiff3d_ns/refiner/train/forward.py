@@ -43,7 +43,7 @@ def refine_for_training(
         eps = refiner._structure_eps(latents, "self")
     decoded = refiner.decode_step(eps, latents, skips)
     if refiner.config.image_residual:
-        decoded = decoded.float() + refiner.residual_base(x, posterior, skips, 1)
+        decoded = decoded.float() + refiner.residual_base(x, latents, skips)
     return refiner._to_images(decoded, size, out_hw)
 
 
