@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -23,6 +24,7 @@ import torch
 import tyro
 import yaml
 from nerfstudio.data.datasets.base_dataset import InputDataset
+from nerfstudio.utils import writer
 
 from dualdiff3d_ns.data.blender_sparse_dataparser import BlenderSparseDataParserConfig
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
@@ -127,13 +129,60 @@ def _train_run(scene: Path, num_views: int, config: TripletsConfig, num_images: 
                train_views: Optional[List[int]] = None, timestamp: Optional[str] = None,
                val_views: Optional[List[int]] = None):
     """Train plain 3DGS on N views (or exactly `train_views`) in-process; returns the trained pipeline."""
+    with _own_event_writers():
+        trainer = _run_trainer(scene, num_views, config, num_images, run_dir, train_views, timestamp, val_views)
+        trainer.train()
+    return trainer.pipeline
+
+
+@contextmanager
+def _own_event_writers():
+    """Every nerfstudio Trainer appends its event writers to one module-level list (`writer.EVENT_WRITERS`), made for
+    one trainer per process. Runs made one after another in this process drop theirs when done, so a later run never
+    writes into an earlier run's (or a deleted scratch) folder."""
+    before = len(writer.EVENT_WRITERS)
+    try:
+        yield
+    finally:
+        for added in writer.EVENT_WRITERS[before:]:
+            if getattr(added, "tb_writer", None) is not None:
+                added.tb_writer.close()
+        del writer.EVENT_WRITERS[before:]
+
+
+def _run_timestamp(num_views: int, left_out: Optional[int] = None) -> str:
+    return f"{num_views}views" if left_out is None else f"{num_views}views-loo{left_out}"
+
+
+def load_run(entry: Dict, config: TripletsConfig, triplets_dir: Path, scratch_dir: Path):
+    """The trained pipeline of one manifest entry's run (its checkpoint under `triplets_dir`/runs) and the
+    dataparser config it was trained with; `config` must be the TripletsConfig the triplets were made with (the
+    same model overrides). Nothing under `triplets_dir` is written: the loading trainer's folder is `scratch_dir`."""
+    scene, n, left_out = Path(entry["scene_path"]), int(entry["num_train_views"]), entry.get("left_out_view")
+    num_images = count_images(scene)
+    train = list(entry["train_indices"]) if left_out is not None else None
+    val = [int(left_out)] if left_out is not None else None
+    views = len(train) if train is not None else n
+    models = Path(triplets_dir) / "runs" / scene.name / "dualdiff3d-plain" / _run_timestamp(n, left_out) / "nerfstudio_models"
+    if not any(models.glob("step-*.ckpt")):
+        raise TripletsError(f"{models}: no checkpoint of the run that made {entry['file']}")
+    with _own_event_writers():
+        trainer = _run_trainer(scene, views, config, num_images, Path(scratch_dir), train, _run_timestamp(n, left_out),
+                               val, load_dir=models)
+    return trainer.pipeline, _dataparser(scene, views, config, num_images, train, val)
+
+
+def _run_trainer(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path,
+                 train_views: Optional[List[int]] = None, timestamp: Optional[str] = None,
+                 val_views: Optional[List[int]] = None, load_dir: Optional[Path] = None):
+    """The set-up nerfstudio trainer of one plain 3DGS run (from `load_dir`'s newest checkpoint if given)."""
     trainer_config = build_trainer_config("dualdiff3d-plain")
     trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images, train_views,
                                                                  val_views)
     trainer_config.pipeline.datamanager.data = scene
     trainer_config.output_dir = run_dir
     trainer_config.experiment_name = scene.name
-    trainer_config.timestamp = timestamp or f"{num_views}views"
+    trainer_config.timestamp = timestamp or _run_timestamp(num_views)
     trainer_config.max_num_iterations = config.iterations
     trainer_config.steps_per_save = config.iterations
     trainer_config.steps_per_eval_image = trainer_config.steps_per_eval_all_images = 10 ** 9
@@ -143,10 +192,10 @@ def _train_run(scene: Path, num_views: int, config: TripletsConfig, num_images: 
     trainer_config.pipeline.model.rasterizer_backend = config.rasterizer_backend
     overrides = {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in config.model_overrides.items()}
     apply_overrides(trainer_config, overrides, source="TripletsConfig.model_overrides")
+    trainer_config.load_dir = load_dir
     trainer = trainer_config.setup(local_rank=0, world_size=1)
     trainer.setup()
-    trainer.train()
-    return trainer.pipeline
+    return trainer
 
 
 def _to_uint8(image: torch.Tensor) -> np.ndarray:
@@ -285,7 +334,7 @@ def _leave_one_out_runs(scene: Path, n: int, config: TripletsConfig, num_images:
             print(f"dualdiff3d-make-triplets: {scene.name}, {n} views without {view}: reusing {name}", flush=True)
         else:
             pipeline = _train_run(scene, len(rest), config, num_images, out_dir / "runs", train_views=rest,
-                                  timestamp=f"{n}views-loo{view}", val_views=[view])
+                                  timestamp=_run_timestamp(n, view), val_views=[view])
             arrays, _ = render_triplets(pipeline, _dataparser(scene, len(rest), config, num_images, rest, [view]),
                                         [view])
             arrays["iterations"] = np.asarray(config.iterations, dtype=np.int64)
