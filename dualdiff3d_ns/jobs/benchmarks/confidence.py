@@ -196,7 +196,11 @@ def measure_confidence(config: ConfidenceErrorConfig) -> Dict[str, Any]:
     start = time.time()
     manifest = read_manifest(Path(config.triplets))
     device = torch.device(config.device) if config.device else default_device()
+    if config.num_samples < 1 or not config.noise_strengths:
+        raise TripletsError("dualdiff3d-confidence needs num_samples >= 1 and at least one noise strength")
     refiner = load_refiner(config.refiner, device=device)
+    for strength in config.noise_strengths:  # a bad value stops the job before any run is loaded
+        refiner.config.replace(noise_strength=strength)
     views: List[Dict] = []
     with tempfile.TemporaryDirectory(prefix="dualdiff3d-confidence-") as scratch:
         for entry in manifest["entries"]:
