@@ -32,11 +32,28 @@ def _snapshot(folder: Path):
     return {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
 
 
+def _average_ranks(x: torch.Tensor) -> torch.Tensor:
+    """1-based ranks, tied values sharing the mean of their ranks (float64 throughout)."""
+    ranks = torch.empty_like(x, dtype=torch.float64)
+    ranks[x.argsort(stable=True)] = torch.arange(1, len(x) + 1, dtype=torch.float64)
+    _, inverse = torch.unique(x, return_inverse=True)
+    sums = torch.zeros(int(inverse.max()) + 1, dtype=torch.float64).scatter_add_(0, inverse, ranks)
+    return (sums / torch.bincount(inverse).double())[inverse]
+
+
 def test_rank_correlation_orders_confidence_against_error():
     error = torch.tensor([0.1, 0.2, 0.3, 0.4])
     assert _rank_correlation(torch.tensor([0.9, 0.8, 0.5, 0.1]), error) == pytest.approx(1.0)
     assert _rank_correlation(torch.tensor([0.1, 0.5, 0.8, 0.9]), error) == pytest.approx(-1.0)
     assert math.isnan(_rank_correlation(torch.ones(4), error))  # a constant term carries no information
+    # 10^5 tied values (C_proj is 0 wherever nothing reprojects): average ranks, no integer overflow.
+    g = torch.Generator().manual_seed(0)
+    confidence = torch.rand(200_000, generator=g, dtype=torch.float64)
+    confidence[:100_000] = 0.0
+    error = 1 - confidence + 0.5 * torch.rand(200_000, generator=g, dtype=torch.float64)
+    rc, re = _average_ranks(confidence), _average_ranks(-error)
+    pearson = float(((rc - rc.mean()) * (re - re.mean())).mean() / (rc.std(unbiased=False) * re.std(unbiased=False)))
+    assert _rank_correlation(confidence, error) == pytest.approx(pearson, abs=1e-9)
 
 
 def test_confidence_job_measures_every_view_deterministically_and_writes_nothing_in_the_triplets(tmp_path):

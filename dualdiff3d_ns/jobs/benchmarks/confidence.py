@@ -32,9 +32,9 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
+from scipy.stats import spearmanr
 import tyro
 from nerfstudio.data.datasets.base_dataset import InputDataset
-from torchmetrics.functional import spearman_corrcoef
 
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.geometry import intrinsics_matrix, pose_distance, scene_scale
@@ -135,10 +135,12 @@ def _render_entry(entry: Dict[str, Any], arrays, config: ConfidenceErrorConfig, 
 
 
 def _rank_correlation(confidence: torch.Tensor, error: torch.Tensor) -> float:
-    """Spearman ρ(confidence, −error) with average ranks for ties (NaN when either is constant)."""
+    """Spearman ρ(confidence, −error) with average ranks for ties (NaN when either is constant). scipy's: it ranks
+    in float64; torchmetrics 1.9 sums tied ranks in int32, which overflows for the 10⁵ tied pixels a term such as
+    C_proj (0 wherever nothing reprojects) has."""
     if confidence.numel() < 2 or float(confidence.std()) == 0.0 or float(error.std()) == 0.0:
         return float("nan")
-    return float(spearman_corrcoef(confidence.double(), -error.double()))
+    return float(spearmanr(confidence.double().numpy(), -error.double().numpy()).statistic)
 
 
 def _measure(views: List[Dict], refiner, config: ConfidenceErrorConfig, strength: float) -> Dict[str, Any]:
