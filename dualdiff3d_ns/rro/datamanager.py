@@ -138,6 +138,10 @@ class RRODatamanager(FullImageDatamanager):
         options = rro.refiner.load_arguments()
         CONSOLE.log(f"[RRO] loading the refiner ({rro.refiner_mode}, {rro.refiner_weights or 'default weights'}"
                     + (f", {options}" if options else "") + ")")
+        if rro.refiner_weights is None:
+            CONSOLE.log("[yellow][RRO] no rro.refiner_weights: the embedded small refiner does not beat its input "
+                        "renders on held-out views (docs/refiner.md, 'Shipped default'); validation and rollback "
+                        "limit the damage. Pass Difix weights for the paper's refiner")
         return make_refiner(rro, device)
 
     # ------------------------------------------------------------------ training
