@@ -19,7 +19,7 @@ TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
 EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
 O_CPU="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 100 pipeline.model.refine_every 50 pipeline.model.sh_degree_interval 200 pipeline.model.stop_split_at 600"
 O_GPU="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 300 pipeline.model.refine_every 100 pipeline.model.sh_degree_interval 500 pipeline.model.stop_split_at 2500"
-ADAPT="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 8 --loss.lambda-gram 0.02 --mixed-precision False --steps-per-image 0 --device cuda"
+ADAPT="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 8 --loss.lambda-gram 0.02 --no-mixed-precision --steps-per-image 0 --device cuda"
 
 triplets() {  # $1 tag, $2 scene, $3 downscale, $4 iterations, $5 overrides
   local c="--view-counts 3 --iterations $4 --downscale-factor $3 --rasterizer-backend gsplat"

@@ -1,13 +1,13 @@
 """Pack (here) and unpack (on the GPU machine) what a device call needs besides the wheels, inside the 64 MiB that
-travel: the LPIPS backbones as int8 (per output channel; the VGG16 npz is 59 MB in float32), the LLFF scenes
+travel: the LPIPS backbones in 8 or 16 bits (STORAGE; the VGG16 npz is 59 MB in float32), the LLFF scenes
 downscaled the way `llff-data` does it (Lanczos, RGB PNG in images_{d}/, so that `--downscale-factor d` reads them
 as they are), and the TAEF2 files.
 
     python benchmarks/device_pack.py pack --shared ../shared --out .whl --scenes fern flower --factors 16 32
     python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights     # on the device
-    python benchmarks/device_pack.py check --shared ../shared                           # LPIPS int8 vs float32
+    python benchmarks/device_pack.py check --shared ../shared                           # LPIPS packed vs float32
 
-The int8 backbones are an experiment's transport, not a release format: `check` measures what they change.
+The packed backbones are an experiment's transport, not a release format: `check` measures what they change.
 """
 
 from __future__ import annotations
@@ -19,15 +19,20 @@ from pathlib import Path
 import numpy as np
 
 BACKBONES = ("alexnet", "vgg16")
+STORAGE = {"alexnet": "float16", "vgg16": "int8"}
+"""AlexNet (10 MB; it scores the evaluations' LPIPS) travels in float16: int8 moved LPIPS-alex by up to 0.006 on the
+lpips examples. VGG16 (59 MB; only the refiner's training loss uses it) travels in int8 (LPIPS-vgg moved <= 0.001)."""
 
 
-def quantize(npz: Path, out: Path) -> None:
-    """Weights (ndim >= 2) as int8 with one float32 scale per output channel; biases kept in float32."""
+def quantize(npz: Path, out: Path, storage: str = "int8") -> None:
+    """Weights (ndim >= 2) as int8 with one float32 scale per output channel (or all in float16); biases float32."""
     packed = {}
     with np.load(npz) as data:
         for name in data.files:
             w = data[name].astype(np.float32)
-            if w.ndim >= 2:
+            if storage == "float16":
+                packed[name] = w.astype(np.float16)
+            elif w.ndim >= 2:
                 scale = np.abs(w.reshape(w.shape[0], -1)).max(axis=1) / 127.0
                 scale[scale == 0] = 1.0
                 q = np.round(w / scale.reshape((-1,) + (1,) * (w.ndim - 1)))
@@ -49,7 +54,7 @@ def dequantize(packed_path: Path, out: Path) -> None:
                 q = data[name].astype(np.float32)
                 arrays[base] = q * data[base + ".scale"].reshape((-1,) + (1,) * (q.ndim - 1))
             else:
-                arrays[name] = data[name]
+                arrays[name] = data[name].astype(np.float32)
     np.savez(out, **arrays)
 
 
@@ -87,9 +92,9 @@ def main() -> None:
     args = parser.parse_args()
 
     if args.command == "pack":
-        (args.out / "int8").mkdir(parents=True, exist_ok=True)
+        (args.out / "backbones").mkdir(parents=True, exist_ok=True)
         for name in BACKBONES:
-            quantize(args.shared / "weights" / f"lpips_{name}.npz", args.out / "int8" / f"lpips_{name}.npz")
+            quantize(args.shared / "weights" / f"lpips_{name}.npz", args.out / "backbones" / f"lpips_{name}.npz", STORAGE[name])
         shutil.copytree(args.shared / "weights" / "taef2", args.out / "taef2", dirs_exist_ok=True)
         for scene in args.scenes:
             if any(f % 8 for f in args.factors):
@@ -98,13 +103,13 @@ def main() -> None:
     elif args.command == "unpack":
         args.weights_dir.mkdir(parents=True, exist_ok=True)
         for name in BACKBONES:
-            dequantize(args.src / "int8" / f"lpips_{name}.npz", args.weights_dir / f"lpips_{name}.npz")
+            dequantize(args.src / "backbones" / f"lpips_{name}.npz", args.weights_dir / f"lpips_{name}.npz")
     else:
         check(args.shared)
 
 
 def check(shared: Path) -> None:
-    """LPIPS (alex, vgg) on the lpips example pairs with the float32 and the int8 round-tripped backbones."""
+    """LPIPS (alex, vgg) on the lpips example pairs with the float32 and the packed (STORAGE) round-tripped backbones."""
     import os
     import tempfile
 
@@ -118,14 +123,14 @@ def check(shared: Path) -> None:
     images = [torch.from_numpy(np.asarray(Image.open(p).convert("RGB"), dtype=np.float32) / 127.5 - 1)
               .permute(2, 0, 1)[None] for p in examples]
     results = {}
-    for label in ("float32", "int8"):
+    for label in ("float32", "packed"):
         with tempfile.TemporaryDirectory() as tmp:
             weights = Path(tmp) / "w"
             weights.mkdir()
             for name in BACKBONES:
                 src = shared / "weights" / f"lpips_{name}.npz"
-                if label == "int8":
-                    quantize(src, Path(tmp) / f"{name}.q.npz")
+                if label == "packed":
+                    quantize(src, Path(tmp) / f"{name}.q.npz", STORAGE[name])
                     dequantize(Path(tmp) / f"{name}.q.npz", weights / f"lpips_{name}.npz")
                 else:
                     shutil.copy2(src, weights / f"lpips_{name}.npz")
@@ -138,7 +143,7 @@ def check(shared: Path) -> None:
                     results[(label, net)] = [float(model(images[0], im)) for im in images[1:]]
     for net in ("alex", "vgg"):
         print(net, "float32", [f"{v:.4f}" for v in results[("float32", net)]],
-              "int8", [f"{v:.4f}" for v in results[("int8", net)]])
+              STORAGE["alexnet" if net == "alex" else "vgg16"], [f"{v:.4f}" for v in results[("packed", net)]])
 
 
 if __name__ == "__main__":
