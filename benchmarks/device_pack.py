@@ -76,6 +76,24 @@ def downscale_llff(scene: Path, out: Path, factors) -> None:
                 image.convert("RGB").resize((width, height), Image.LANCZOS).save(target / (Path(name).stem + ".png"))
 
 
+def downscale_blender(scene: Path, out: Path, size: int) -> None:
+    """transforms_*.json + their images resized to size x size (RGBA kept; blender-sparse composites alpha). The
+    intrinsics follow, as nerfstudio derives the focal length from camera_angle_x and the first image's width."""
+    import json
+
+    from PIL import Image
+
+    out.mkdir(parents=True, exist_ok=True)
+    for transforms in sorted(scene.glob("transforms_*.json")):
+        shutil.copy2(transforms, out / transforms.name)
+        for frame in json.loads(transforms.read_text())["frames"]:
+            rel = Path(frame["file_path"])
+            rel = rel if rel.suffix else rel.with_suffix(".png")
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            with Image.open(scene / rel) as image:
+                image.resize((size, size), Image.LANCZOS).save(out / rel)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -84,6 +102,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--scenes", nargs="*", default=["fern", "flower"])
     p.add_argument("--factors", nargs="*", type=int, default=[32])
+    p.add_argument("--blender-scenes", nargs="*", default=[])
+    p.add_argument("--blender-size", type=int, default=100)
     u = sub.add_parser("unpack")
     u.add_argument("--src", type=Path, required=True)
     u.add_argument("--weights-dir", type=Path, required=True)
@@ -100,6 +120,9 @@ def main() -> None:
             if any(f % 8 for f in args.factors):
                 raise SystemExit(f"--factors must be multiples of 8 (made from images_8/), got {args.factors}")
             downscale_llff(args.shared / "data" / "llff" / scene, args.out / "data" / "llff" / scene, args.factors)
+        for scene in args.blender_scenes:
+            downscale_blender(args.shared / "data" / "nerf_synthetic" / scene,
+                              args.out / "data" / "nerf_synthetic" / scene, args.blender_size)
     elif args.command == "unpack":
         args.weights_dir.mkdir(parents=True, exist_ok=True)
         for name in BACKBONES:

@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# GPU call (issue 11, items 2, 3, 5, 6): can a scene-independent default refiner beat the renders on a scene it never
+# saw, given a GPU's budget? Triplets of fern, flower (126x94) and lego (100x100) from plain 3DGS on 3 / 6 / 9 views,
+# 800 iterations, seeds 0 and 1; the image-residual TAEF2 refiner (identity at step 0) trained leave-one-scene-out
+# (the held-out scene's images never seen; it is scored on its seed-0 triplets), DualDiff and Difix-mode, and once
+# on all three scenes (the candidate default, saved in float16 to $OUT). Results: $OUT/results.tgz, refreshed as
+# each stage ends. Here first: bash benchmarks/device_adapt_prep.sh.
+set -uo pipefail
+T0=$(date +%s)
+. benchmarks/device_env.sh || exit 1
+python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights || exit 1
+export DUALDIFF3D_WEIGHTS_DIR=/tmp/weights OMP_NUM_THREADS=2
+W=/tmp/loso; R=$W/results; mkdir -p "$R"
+date -u +%FT%TZ > "$R/date.txt"; nvidia-smi --query-gpu=name --format=csv,noheader >> "$R/date.txt"
+stamp() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$R/times.txt"; }
+pack() { tar -czf "$OUT/r.tmp" -C "$W" results && mv "$OUT/r.tmp" "$OUT/results.tgz"; }
+MT="python3 -m dualdiff3d_ns.jobs.make_triplets"
+TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
+EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
+O="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 100 pipeline.model.refine_every 50 pipeline.model.sh_degree_interval 200 pipeline.model.stop_split_at 600"
+STEPS=${STEPS:-1500}; SAVE=${SAVE:-500}; TRAIN_UNTIL=${TRAIN_UNTIL:-470}  # s after the start: trainings stopped there
+TRAIN="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 16 --crop-size 64 --loss.lambda-gram 0.02 --color-jitter 0.2 --max-steps $STEPS --steps-per-save $SAVE --no-mixed-precision --steps-per-image 0 --device cuda"
+path() { case $1 in lego) echo .whl/data/nerf_synthetic/lego;; *) echo .whl/data/llff/$1;; esac; }
+scale() { case $1 in lego) echo "";; *) echo "--downscale-factor 32";; esac; }
+
+for s in fern flower lego; do for seed in 0 1; do
+  ( $MT --scenes $(path $s) --out-dir $W/t-$s-$seed --view-counts 3 6 9 --iterations 800 $(scale $s) --seed $seed \
+      --rasterizer-backend gsplat --model-overrides $O > $W/t-$s-$seed.log 2>&1; stamp "triplets $s seed $seed" ) &
+done; done
+wait
+for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json $R/manifest_$s-$seed.json; done; done
+pack
+$TR --triplets $W/t-fern-0 --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
+for h in fern flower lego; do
+  src=""; for s in fern flower lego; do [ $s = $h ] && src="$src $W/t-$s-0" || src="$src $W/t-$s-0 $W/t-$s-1"; done
+  $MT --merge $src --out-dir $W/fold-$h --eval-scenes $h > $W/merge-$h.log 2>&1
+done
+$MT --merge $W/t-fern-0 $W/t-fern-1 $W/t-flower-0 $W/t-flower-1 $W/t-lego-0 $W/t-lego-1 --out-dir $W/fold-all > $W/merge-all.log 2>&1
+stamp "merged"
+left=$(( TRAIN_UNTIL - ($(date +%s) - T0) ))
+for h in fern flower lego; do for m in dualdiff difix; do
+  ( timeout $left $TR --triplets $W/fold-$h --output-dir $W/r-$h-$m --init-weights $W/ae/final --mode $m $TRAIN > $W/r-$h-$m.log 2>&1
+    stamp "fold $h $m trained"; grep "steps/s" $W/r-$h-$m.log | tail -1 >> $R/times.txt ) &
+done; done
+( timeout $left $TR --triplets $W/fold-all --output-dir $W/r-all-dualdiff --init-weights $W/ae/final --mode dualdiff $TRAIN > $W/r-all.log 2>&1
+  stamp "all-scenes dualdiff trained" ) &
+wait
+for h in fern flower lego; do
+  refs="autoencoder=$W/ae/final"
+  for m in dualdiff difix; do  # the checkpoints that exist (a training stopped at TRAIN_UNTIL has fewer)
+    for s in $(seq $SAVE $SAVE $((STEPS - 1))); do
+      d=$W/r-$h-$m/checkpoints/step-$(printf %07d $s)/refiner; [ -f $d/model.safetensors ] && refs="$refs $m-$s=$d"; done
+    [ -f $W/r-$h-$m/final/model.safetensors ] && refs="$refs $m-$STEPS=$W/r-$h-$m/final"
+  done
+  ( $EV --triplets $W/fold-$h --refiners $refs --out-json $R/loso_$h.json --out-md $R/loso_$h.md --grid $R/grid_$h.jpg \
+      --device cuda > $W/eval-$h.log 2>&1 || tail -5 $W/eval-$h.log; stamp "eval $h" ) &
+done
+# The all-scenes refiner's checkpoints in float16 (11.5 MB each; a file from $OUT may hold 16 MiB), one tar each.
+python3 - "$W/r-all-dualdiff" "$W/fp16" <<'EOF'
+import sys, shutil
+from pathlib import Path
+from safetensors.torch import load_file, save_file
+src, out = Path(sys.argv[1]), Path(sys.argv[2])
+for name, folder in [("final", src / "final")] + [(p.name, p / "refiner") for p in sorted((src / "checkpoints").glob("step-*"))]:
+    if (folder / "model.safetensors").is_file():
+        (out / name).mkdir(parents=True, exist_ok=True)
+        shutil.copy2(folder / "config.json", out / name / "config.json")
+        save_file({k: v.half() for k, v in load_file(folder / "model.safetensors").items()}, out / name / "model.safetensors")
+EOF
+for d in $W/fp16/*; do [ -d $d ] && tar -cf $OUT/all_$(basename $d).tar -C $W/fp16 $(basename $d); done
+wait
+cat $R/loso_*.md
+stamp "end"; pack
+ls -la $OUT
