@@ -28,7 +28,8 @@ for s in fern flower lego; do for seed in 0 1; do
       --rasterizer-backend gsplat --model-overrides $O > $W/t-$s-$seed.log 2>&1; stamp "triplets $s seed $seed" ) &
 done; done
 wait
-for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json $R/manifest_$s-$seed.json; done; done
+for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json $R/manifest_$s-$seed.json; done
+  mkdir -p $R/triplets/t-$s-0 && cp $W/t-$s-0/*.npz $W/t-$s-0/manifest.json $R/triplets/t-$s-0/; done  # the held-out sets
 pack
 $TR --triplets $W/t-fern-0 --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
 for h in fern flower lego; do
