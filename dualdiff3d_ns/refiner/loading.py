@@ -188,6 +188,10 @@ def _weights_file(folder: Path, what: str) -> Path:
     raise RefinerWeightsNotFoundError(f"{folder}: no {what} weights (expected one of {', '.join(WEIGHT_NAMES[:2])})")
 
 
+_ALIGNMENT = 64
+"""Bytes: the alignment of PyTorch's CPU allocator, which loaded weights are given (see _read_weights)."""
+
+
 def _read_weights(file: Path) -> dict[str, torch.Tensor]:
     if file.name.endswith(".index.json"):
         index = _read_json(file)
@@ -204,9 +208,13 @@ def _read_weights(file: Path) -> dict[str, torch.Tensor]:
         from safetensors.torch import load_file
 
         try:
-            return load_file(str(file))
+            state = load_file(str(file))
         except Exception as err:  # safetensors raises its own error types for truncated/invalid files
             raise RefinerWeightsError(f"{file}: not a readable safetensors file ({err})") from None
+        # safetensors' tensors start wherever the file's header put them (e.g. 24 bytes past a 64-byte boundary);
+        # CPU kernels take other code paths for such data, so a loaded refiner computed different last bits than
+        # the one saved (seen on an AMD EPYC host). A copy gets the allocator's alignment.
+        return {k: v if v.data_ptr() % _ALIGNMENT == 0 else v.clone() for k, v in state.items()}
     try:
         return torch.load(file, map_location="cpu", weights_only=True)
     except Exception as err:
