@@ -18,7 +18,7 @@ MT="python3 -m dualdiff3d_ns.jobs.make_triplets"
 TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
 EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
 O="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 100 pipeline.model.refine_every 50 pipeline.model.sh_degree_interval 200 pipeline.model.stop_split_at 600"
-STEPS=${STEPS:-1500}; SAVE=${SAVE:-500}; TRAIN_UNTIL=${TRAIN_UNTIL:-470}  # s after the start: trainings stopped there
+STEPS=${STEPS:-1500}; SAVE=${SAVE:-500}; TRAIN_UNTIL=${TRAIN_UNTIL:-420}  # s after the start: trainings stopped there
 TRAIN="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 16 --crop-size 64 --loss.lambda-gram 0.02 --color-jitter 0.2 --max-steps $STEPS --steps-per-save $SAVE --no-mixed-precision --steps-per-image 0 --device cuda"
 path() { case $1 in lego) echo .whl/data/nerf_synthetic/lego;; *) echo .whl/data/llff/$1;; esac; }
 scale() { case $1 in lego) echo "";; *) echo "--downscale-factor 32";; esac; }
