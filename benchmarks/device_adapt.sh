@@ -6,18 +6,8 @@
 # Here first: bash benchmarks/device_adapt_prep.sh (.whl/: wheels, int8 LPIPS backbones, scenes, TAEF2).
 set -uo pipefail
 T0=$(date +%s)
-. benchmarks/device_env.sh || exit 1
-python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights || exit 1
-export DUALDIFF3D_WEIGHTS_DIR=/tmp/weights OMP_NUM_THREADS=2
-W=/tmp/adapt; R=$W/results; mkdir -p "$R"
-date -u +%FT%TZ > "$R/date.txt"
-nvidia-smi --query-gpu=name --format=csv,noheader >> "$R/date.txt"
-stamp() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$R/times.txt"; }
-pack() { tar -czf "$OUT/r.tmp" -C "$W" results && mv "$OUT/r.tmp" "$OUT/results.tgz"; }
-MT="python3 -m dualdiff3d_ns.jobs.make_triplets"
-TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
-EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
-O_CPU="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 100 pipeline.model.refine_every 50 pipeline.model.sh_degree_interval 200 pipeline.model.stop_split_at 600"
+W=/tmp/adapt
+. benchmarks/device_refiner_env.sh || exit 1
 O_GPU="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 300 pipeline.model.refine_every 100 pipeline.model.sh_degree_interval 500 pipeline.model.stop_split_at 2500"
 ADAPT="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 8 --loss.lambda-gram 0.02 --no-mixed-precision --steps-per-image 0 --device cuda"
 

@@ -7,17 +7,8 @@
 # each stage ends. Here first: bash benchmarks/device_adapt_prep.sh.
 set -uo pipefail
 T0=$(date +%s)
-. benchmarks/device_env.sh || exit 1
-python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights || exit 1
-export DUALDIFF3D_WEIGHTS_DIR=/tmp/weights OMP_NUM_THREADS=2
-W=/tmp/loso; R=$W/results; mkdir -p "$R"
-date -u +%FT%TZ > "$R/date.txt"; nvidia-smi --query-gpu=name --format=csv,noheader >> "$R/date.txt"
-stamp() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$R/times.txt"; }
-pack() { tar -czf "$OUT/r.tmp" -C "$W" results && mv "$OUT/r.tmp" "$OUT/results.tgz"; }
-MT="python3 -m dualdiff3d_ns.jobs.make_triplets"
-TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
-EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
-O="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 100 pipeline.model.refine_every 50 pipeline.model.sh_degree_interval 200 pipeline.model.stop_split_at 600"
+W=/tmp/loso
+. benchmarks/device_refiner_env.sh || exit 1
 STEPS=${STEPS:-1500}; SAVE=${SAVE:-500}; TRAIN_UNTIL=${TRAIN_UNTIL:-420}  # s after the start: trainings stopped there
 TRAIN="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 16 --crop-size 64 --loss.lambda-gram 0.02 --color-jitter 0.2 --max-steps $STEPS --steps-per-save $SAVE --no-mixed-precision --steps-per-image 0 --device cuda"
 path() { case $1 in lego) echo .whl/data/nerf_synthetic/lego;; *) echo .whl/data/llff/$1;; esac; }
@@ -25,7 +16,7 @@ scale() { case $1 in lego) echo "";; *) echo "--downscale-factor 32";; esac; }
 
 for s in fern flower lego; do for seed in 0 1; do
   ( $MT --scenes $(path $s) --out-dir $W/t-$s-$seed --view-counts 3 6 9 --iterations 800 $(scale $s) --seed $seed \
-      --rasterizer-backend gsplat --model-overrides $O > $W/t-$s-$seed.log 2>&1; stamp "triplets $s seed $seed" ) &
+      --rasterizer-backend gsplat --model-overrides $O_CPU > $W/t-$s-$seed.log 2>&1; stamp "triplets $s seed $seed" ) &
 done; done
 wait
 for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json $R/manifest_$s-$seed.json; done

@@ -1,0 +1,15 @@
+# Sourced on the GPU machine by device_adapt.sh and device_loso.sh, with T0 (start, s) and W (work folder) set:
+# the offline environment (device_env.sh), the LPIPS backbones of device_pack.py unpacked for DUALDIFF3D_WEIGHTS_DIR,
+# $W/results/, `stamp` (a line of times.txt, seconds since T0) and `pack` ($OUT/results.tgz, replaced atomically).
+. benchmarks/device_env.sh || return 1
+python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights || return 1
+export DUALDIFF3D_WEIGHTS_DIR=/tmp/weights OMP_NUM_THREADS=2
+R=$W/results; mkdir -p "$R"
+date -u +%FT%TZ > "$R/date.txt"; nvidia-smi --query-gpu=name --format=csv,noheader >> "$R/date.txt"
+stamp() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$R/times.txt"; }
+pack() { tar -czf "$OUT/r.tmp" -C "$W" results && mv "$OUT/r.tmp" "$OUT/results.tgz"; }
+MT="python3 -m dualdiff3d_ns.jobs.make_triplets"
+TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
+EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
+# make-triplets' plain-3DGS overrides of the CPU recipe (docs/refiner.md), 800 iterations.
+O_CPU="pipeline.model.num_downscales 0 pipeline.model.num_random 3000 pipeline.model.warmup_length 100 pipeline.model.refine_every 50 pipeline.model.sh_degree_interval 200 pipeline.model.stop_split_at 600"
