@@ -33,6 +33,14 @@ evaluate() {  # $1 tag, $2 intermediate checkpoints (steps); the final weights o
   stamp "$1: eval"; cat $R/eval_$1.md 2>/dev/null; pack
 }
 
+if [ "${QUICK:-0}" = 1 ]; then  # a short call (little device time left): the CPU-size recipe on fern alone, timed
+  triplets fern fern 32 800 "$O_CPU"; pack
+  $TR --triplets $W/fern-loo --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
+  stamp "untrained TAEF2 base"
+  adapt fern dualdiff 200 64 50
+  evaluate fern "50 100 150" ""
+  stamp "end"; pack; exit 0
+fi
 # The CPU-size runs first (their timing is the comparison with the CPU), the GPU-size ones beside them.
 cpu=""; for s in fern flower; do triplets $s $s 32 800 "$O_CPU" & cpu="$cpu $!"; done
 for s in fern flower; do triplets g$s $s 16 3000 "$O_GPU" & done
