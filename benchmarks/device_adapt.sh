@@ -3,7 +3,7 @@
 # flower, at the CPU recipe's size (126x94, leave-one-out 3DGS 800 iterations, 200 fine-tuning steps) and at a
 # GPU-sized one (252x189, 3000 iterations, 500 steps, 128 px crops). Each stage's results (triplets, eval JSONs,
 # grids, times.txt) are packed into $OUT/results.tgz as soon as it ends, so a run stopped at its limit keeps them.
-# Here first: bash benchmarks/device_adapt_prep.sh (.whl/: wheels, int8 LPIPS backbones, scenes, TAEF2).
+# Here first: bash benchmarks/device_adapt_prep.sh (.whl/: wheels, packed LPIPS backbones, scenes, TAEF2).
 set -uo pipefail
 T0=$(date +%s)
 W=/tmp/adapt
@@ -25,12 +25,13 @@ adapt() {  # $1 tag, $2 mode, $3 steps, $4 crop, $5 save every
 }
 evaluate() {  # $1 tag, $2 intermediate checkpoints (steps); the final weights of each run are added
   local refs="autoencoder=$W/ae/final"
-  for s in $2; do refs="$refs dualdiff-$s=$W/res-$1-dualdiff/checkpoints/step-$(printf %07d $s)/refiner"; done
-  refs="$refs dualdiff-final=$W/res-$1-dualdiff/final"
-  [ -d $W/res-$1-difix/final ] && refs="$refs difix-final=$W/res-$1-difix/final"
+  for s in $2; do  # complete checkpoints only (trainer_state.pt is written last)
+    d=$W/res-$1-dualdiff/checkpoints/step-$(printf %07d $s); [ -f $d/trainer_state.pt ] && refs="$refs dualdiff-$s=$d/refiner"; done
+  grep -qs "weights in" $W/res-$1-dualdiff.log && refs="$refs dualdiff-final=$W/res-$1-dualdiff/final"
+  grep -qs "weights in" $W/res-$1-difix.log && refs="$refs difix-final=$W/res-$1-difix/final"
   $EV --triplets $W/$1-eval --refiners $refs --out-json $R/eval_$1.json --out-md $R/eval_$1.md \
     --grid $R/grid_$1.jpg --device cuda > $W/eval-$1.log 2>&1 || tail -5 $W/eval-$1.log
-  stamp "$1: eval"; cat $R/eval_$1.md 2>/dev/null; pack
+  stamp "$1: eval"; cat $R/eval_$1.md 2>/dev/null; logs; pack
 }
 
 if [ "${QUICK:-0}" = 1 ]; then  # a short call (little device time left): the CPU-size recipe on fern alone, timed
@@ -41,7 +42,8 @@ if [ "${QUICK:-0}" = 1 ]; then  # a short call (little device time left): the CP
   evaluate fern "50 100 150" ""
   stamp "end"; pack; exit 0
 fi
-# The CPU-size runs first (their timing is the comparison with the CPU), the GPU-size ones beside them.
+# The CPU-size runs first (their timing is the comparison with the CPU), the GPU-size ones beside them: the times
+# are those of runs sharing the GPU, an upper bound of each one alone.
 cpu=""; for s in fern flower; do triplets $s $s 32 800 "$O_CPU" & cpu="$cpu $!"; done
 for s in fern flower; do triplets g$s $s 16 3000 "$O_GPU" & done
 wait $cpu
@@ -49,7 +51,7 @@ for s in fern flower; do cp $W/$s-loo/manifest.json $R/manifest_$s-loo.json; cp 
 pack
 $TR --triplets $W/fern-loo --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
 stamp "untrained TAEF2 base"
-adapt fern dualdiff 200 64 50          # alone on the GPU (the GPU-size 3DGS runs beside it): the recipe's timing
+adapt fern dualdiff 200 64 50  # the recipe's timing: the only refiner training then, but beside the GPU-size 3DGS runs
 rest=""; for s in fern flower; do adapt $s difix 200 64 50 & rest="$rest $!"; done
 adapt flower dualdiff 200 64 50 & rest="$rest $!"
 wait $rest

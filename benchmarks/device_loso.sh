@@ -3,8 +3,8 @@
 # saw, given a GPU's budget? Triplets of fern, flower (126x94) and lego (100x100) from plain 3DGS on 3 / 6 / 9 views,
 # 800 iterations, seeds 0 and 1; the image-residual TAEF2 refiner (identity at step 0) trained leave-one-scene-out
 # (the held-out scene's images never seen; it is scored on its seed-0 triplets), DualDiff and Difix-mode, and once
-# on all three scenes (the candidate default, saved in float16 to $OUT). Results: $OUT/results.tgz, refreshed as
-# each stage ends. Here first: bash benchmarks/device_adapt_prep.sh.
+# on all three scenes (the candidate default, saved in float16 to $OUT). Results: $OUT/results.tgz (eval JSONs and
+# tables, grids, manifests, times, log tails), refreshed as each stage ends; the held-out triplets: triplets_*.tar. Here first: bash benchmarks/device_adapt_prep.sh.
 set -uo pipefail
 T0=$(date +%s)
 W=/tmp/loso
@@ -14,47 +14,65 @@ TRAIN="--image-residual True --lr 1e-4 --skip-lr-scale 10 --batch-size 16 --crop
 path() { case $1 in lego) echo .whl/data/nerf_synthetic/lego;; *) echo .whl/data/llff/$1;; esac; }
 scale() { case $1 in lego) echo "";; *) echo "--downscale-factor 32";; esac; }
 
+# Seed 1 runs on a link named <scene>_s1, so that its triplet files (named after the scene folder) do not collide
+# with seed 0's in the merged folds.
+mkdir -p $W/scenes
+for s in fern flower lego; do ln -sfn $PWD/$(path $s) $W/scenes/$s; ln -sfn $PWD/$(path $s) $W/scenes/${s}_s1; done
 for s in fern flower lego; do for seed in 0 1; do
-  ( $MT --scenes $(path $s) --out-dir $W/t-$s-$seed --view-counts 3 6 9 --iterations 800 $(scale $s) --seed $seed \
+  name=$s; [ $seed = 1 ] && name=${s}_s1
+  ( $MT --scenes $W/scenes/$name --out-dir $W/t-$s-$seed --view-counts 3 6 9 --iterations 800 $(scale $s) --seed $seed \
       --rasterizer-backend gsplat --model-overrides $O_CPU > $W/t-$s-$seed.log 2>&1; stamp "triplets $s seed $seed" ) &
 done; done
 wait
-for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json $R/manifest_$s-$seed.json; done
-  mkdir -p $R/triplets/t-$s-0 && cp $W/t-$s-0/*.npz $W/t-$s-0/manifest.json $R/triplets/t-$s-0/; done  # the held-out sets
+logs
+for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json $R/manifest_$s-$seed.json; done; done
+# The held-out sets (seed 0) come back one tar per scene: together they are too large for results.tgz's 16 MiB.
+for s in fern flower lego; do tar -cf $OUT/triplets_$s.tar -C $W t-$s-0/manifest.json $(cd $W && ls t-$s-0/*.npz); done
 pack
 $TR --triplets $W/t-fern-0 --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
 for h in fern flower lego; do
   src=""; for s in fern flower lego; do [ $s = $h ] && src="$src $W/t-$s-0" || src="$src $W/t-$s-0 $W/t-$s-1"; done
-  $MT --merge $src --out-dir $W/fold-$h --eval-scenes $h > $W/merge-$h.log 2>&1
+  $MT --merge $src --out-dir $W/fold-$h --eval-scenes $h > $W/merge-$h.log 2>&1 || tail -3 $W/merge-$h.log
 done
-$MT --merge $W/t-fern-0 $W/t-fern-1 $W/t-flower-0 $W/t-flower-1 $W/t-lego-0 $W/t-lego-1 --out-dir $W/fold-all > $W/merge-all.log 2>&1
+$MT --merge $W/t-fern-0 $W/t-fern-1 $W/t-flower-0 $W/t-flower-1 $W/t-lego-0 $W/t-lego-1 --out-dir $W/fold-all > $W/merge-all.log 2>&1 || tail -3 $W/merge-all.log
 stamp "merged"
 left=$(( TRAIN_UNTIL - ($(date +%s) - T0) ))
+if [ $left -lt 60 ]; then echo "only $left s left before TRAIN_UNTIL: no training"; logs; pack; exit 1; fi
 for h in fern flower lego; do for m in dualdiff difix; do
   ( timeout $left $TR --triplets $W/fold-$h --output-dir $W/r-$h-$m --init-weights $W/ae/final --mode $m $TRAIN > $W/r-$h-$m.log 2>&1
-    stamp "fold $h $m trained"; grep "steps/s" $W/r-$h-$m.log | tail -1 >> $R/times.txt ) &
+    stamp "fold $h $m trained"; echo "fold $h $m: $(grep "steps/s" $W/r-$h-$m.log | tail -1)" >> $R/times.txt ) &
 done; done
-( timeout $left $TR --triplets $W/fold-all --output-dir $W/r-all-dualdiff --init-weights $W/ae/final --mode dualdiff $TRAIN > $W/r-all.log 2>&1
+( timeout $left $TR --triplets $W/fold-all --output-dir $W/r-all-dualdiff --init-weights $W/ae/final --mode dualdiff $TRAIN > $W/r-all-dualdiff.log 2>&1
   stamp "all-scenes dualdiff trained" ) &
 wait
+logs; pack
+# Complete weights only: a checkpoint once its trainer_state.pt exists (written last), final/ once the trainer's
+# last line names it (a training stopped at TRAIN_UNTIL has fewer).
+complete() { case $1 in */final) grep -q "weights in" $2;; *) [ -f $1/../trainer_state.pt ];; esac; }
 for h in fern flower lego; do
   refs="autoencoder=$W/ae/final"
-  for m in dualdiff difix; do  # the checkpoints that exist (a training stopped at TRAIN_UNTIL has fewer)
+  for m in dualdiff difix; do
     for s in $(seq $SAVE $SAVE $((STEPS - 1))); do
-      d=$W/r-$h-$m/checkpoints/step-$(printf %07d $s)/refiner; [ -f $d/model.safetensors ] && refs="$refs $m-$s=$d"; done
-    [ -f $W/r-$h-$m/final/model.safetensors ] && refs="$refs $m-$STEPS=$W/r-$h-$m/final"
+      d=$W/r-$h-$m/checkpoints/step-$(printf %07d $s)/refiner; complete $d && refs="$refs $m-$s=$d"; done
+    complete $W/r-$h-$m/final $W/r-$h-$m.log && refs="$refs $m-$STEPS=$W/r-$h-$m/final"
   done
   ( $EV --triplets $W/fold-$h --refiners $refs --out-json $R/loso_$h.json --out-md $R/loso_$h.md --grid $R/grid_$h.jpg \
       --device cuda > $W/eval-$h.log 2>&1 || tail -5 $W/eval-$h.log; stamp "eval $h" ) &
 done
-# The all-scenes refiner's checkpoints in float16 (11.5 MB each; a file from $OUT may hold 16 MiB), one tar each.
-python3 - "$W/r-all-dualdiff" "$W/fp16" <<'EOF'
+# The all-scenes refiner's complete checkpoints in float16 (11.5 MB each; a file from $OUT may hold 16 MiB), one
+# tar each: with log.txt, results.tgz and the 3 triplet tars, 8 files at most for SAVE = STEPS / 3.
+python3 - "$W/r-all-dualdiff" "$W/fp16" "$STEPS" <<'EOF'
 import sys, shutil
 from pathlib import Path
 from safetensors.torch import load_file, save_file
 src, out = Path(sys.argv[1]), Path(sys.argv[2])
-for name, folder in [("final", src / "final")] + [(p.name, p / "refiner") for p in sorted((src / "checkpoints").glob("step-*"))]:
-    if (folder / "model.safetensors").is_file():
+log = (src.parent / (src.name + ".log")).read_text()
+last = int(sys.argv[3])
+folders = [("final", src / "final")] if "weights in" in log else []
+folders += [(p.name, p / "refiner") for p in sorted((src / "checkpoints").glob("step-*"))
+            if (p / "trainer_state.pt").is_file() and int(p.name[5:]) != last]  # step == last is final/
+for name, folder in folders:
+    if True:
         (out / name).mkdir(parents=True, exist_ok=True)
         shutil.copy2(folder / "config.json", out / name / "config.json")
         save_file({k: v.half() for k, v in load_file(folder / "model.safetensors").items()}, out / name / "model.safetensors")

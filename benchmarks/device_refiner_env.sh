@@ -1,13 +1,16 @@
 # Sourced on the GPU machine by device_adapt.sh and device_loso.sh, with T0 (start, s) and W (work folder) set:
 # the offline environment (device_env.sh), the LPIPS backbones of device_pack.py unpacked for DUALDIFF3D_WEIGHTS_DIR,
-# $W/results/, `stamp` (a line of times.txt, seconds since T0) and `pack` ($OUT/results.tgz, replaced atomically).
+# $W/results/, `stamp` (a line of times.txt, seconds since T0), `logs` (the tail of every $W/*.log into results/logs)
+# and `pack` ($OUT/results.tgz, replaced atomically).
 . benchmarks/device_env.sh || return 1
 python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights || return 1
 export DUALDIFF3D_WEIGHTS_DIR=/tmp/weights OMP_NUM_THREADS=2
 R=$W/results; mkdir -p "$R"
 date -u +%FT%TZ > "$R/date.txt"; nvidia-smi --query-gpu=name --format=csv,noheader >> "$R/date.txt"
 stamp() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$R/times.txt"; }
-pack() { tar -czf "$OUT/r.tmp" -C "$W" results && mv "$OUT/r.tmp" "$OUT/results.tgz"; }
+# tar exits 1 when a file changed while read (a background stamp): the archive is still usable.
+pack() { tar -czf "$OUT/r.tmp" -C "$W" results; [ $? -le 1 ] && mv "$OUT/r.tmp" "$OUT/results.tgz"; }
+logs() { mkdir -p "$R/logs"; for f in "$W"/*.log; do [ -f "$f" ] && tail -n 40 "$f" > "$R/logs/$(basename "$f")"; done; }
 MT="python3 -m dualdiff3d_ns.jobs.make_triplets"
 TR="python3 -m dualdiff3d_ns.refiner.train.trainer"
 EV="python3 -m dualdiff3d_ns.refiner.train.evaluate"
