@@ -25,10 +25,10 @@ adapt() {  # $1 tag, $2 mode, $3 steps, $4 crop, $5 save every
 }
 evaluate() {  # $1 tag, $2 intermediate checkpoints (steps); the final weights of each run are added
   local refs="autoencoder=$W/ae/final"
-  for s in $2; do  # complete checkpoints only (trainer_state.pt is written last)
-    d=$W/res-$1-dualdiff/checkpoints/step-$(printf %07d $s); [ -f $d/trainer_state.pt ] && refs="$refs dualdiff-$s=$d/refiner"; done
-  grep -qs "weights in" $W/res-$1-dualdiff.log && refs="$refs dualdiff-final=$W/res-$1-dualdiff/final"
-  grep -qs "weights in" $W/res-$1-difix.log && refs="$refs difix-final=$W/res-$1-difix/final"
+  local run=$W/res-$1-dualdiff
+  for s in $2; do checkpoint_done $run $s && refs="$refs dualdiff-$s=$run/checkpoints/step-$(printf %07d $s)/refiner"; done
+  run_finished $run && refs="$refs dualdiff-final=$run/final"
+  run_finished $W/res-$1-difix && refs="$refs difix-final=$W/res-$1-difix/final"
   $EV --triplets $W/$1-eval --refiners $refs --out-json $R/eval_$1.json --out-md $R/eval_$1.md \
     --grid $R/grid_$1.jpg --device cuda > $W/eval-$1.log 2>&1 || tail -5 $W/eval-$1.log
   stamp "$1: eval"; cat $R/eval_$1.md 2>/dev/null; logs; pack
@@ -36,8 +36,7 @@ evaluate() {  # $1 tag, $2 intermediate checkpoints (steps); the final weights o
 
 if [ "${QUICK:-0}" = 1 ]; then  # a short call (little device time left): the CPU-size recipe on fern alone, timed
   triplets fern fern 32 800 "$O_CPU"; pack
-  $TR --triplets $W/fern-loo --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
-  stamp "untrained TAEF2 base"
+  taef2_base $W/fern-loo
   adapt fern dualdiff 200 64 50
   evaluate fern "50 100 150" ""
   stamp "end"; pack; exit 0
@@ -49,8 +48,7 @@ for s in fern flower; do triplets g$s $s 16 3000 "$O_GPU" & done
 wait $cpu
 for s in fern flower; do cp $W/$s-loo/manifest.json $R/manifest_$s-loo.json; cp $W/$s-eval/manifest.json $R/manifest_$s-eval.json; done
 pack
-$TR --triplets $W/fern-loo --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
-stamp "untrained TAEF2 base"
+taef2_base $W/fern-loo
 adapt fern dualdiff 200 64 50  # the recipe's timing: the only refiner training then, but beside the GPU-size 3DGS runs
 rest=""; for s in fern flower; do adapt $s difix 200 64 50 & rest="$rest $!"; done
 adapt flower dualdiff 200 64 50 & rest="$rest $!"

@@ -4,7 +4,8 @@
 # 800 iterations, seeds 0 and 1; the image-residual TAEF2 refiner (identity at step 0) trained leave-one-scene-out
 # (the held-out scene's images never seen; it is scored on its seed-0 triplets), DualDiff and Difix-mode, and once
 # on all three scenes (the candidate default, saved in float16 to $OUT). Results: $OUT/results.tgz (eval JSONs and
-# tables, grids, manifests, times, log tails), refreshed as each stage ends; the held-out triplets: triplets_*.tar. Here first: bash benchmarks/device_adapt_prep.sh.
+# tables, grids, manifests, times, log tails), refreshed as each stage ends; the held-out triplets: triplets_*.tar.
+# Here first: bash benchmarks/device_adapt_prep.sh.
 set -uo pipefail
 T0=$(date +%s)
 W=/tmp/loso
@@ -29,7 +30,7 @@ for s in fern flower lego; do for seed in 0 1; do cp $W/t-$s-$seed/manifest.json
 # The held-out sets (seed 0) come back one tar per scene: together they are too large for results.tgz's 16 MiB.
 for s in fern flower lego; do tar -cf $OUT/triplets_$s.tar -C $W t-$s-0/manifest.json $(cd $W && ls t-$s-0/*.npz); done
 pack
-$TR --triplets $W/t-fern-0 --output-dir $W/ae --size taef2 --autoencoder-weights .whl/taef2 --max-steps 0 > $W/ae.log 2>&1
+taef2_base $W/t-fern-0
 for h in fern flower lego; do
   src=""; for s in fern flower lego; do [ $s = $h ] && src="$src $W/t-$s-0" || src="$src $W/t-$s-0 $W/t-$s-1"; done
   $MT --merge $src --out-dir $W/fold-$h --eval-scenes $h > $W/merge-$h.log 2>&1 || tail -3 $W/merge-$h.log
@@ -46,36 +47,34 @@ done; done
   stamp "all-scenes dualdiff trained" ) &
 wait
 logs; pack
-# Complete weights only: a checkpoint once its trainer_state.pt exists (written last), final/ once the trainer's
-# last line names it (a training stopped at TRAIN_UNTIL has fewer).
-complete() { case $1 in */final) grep -q "weights in" $2;; *) [ -f $1/../trainer_state.pt ];; esac; }
+# The weights that are complete (a training stopped at TRAIN_UNTIL has fewer).
 for h in fern flower lego; do
   refs="autoencoder=$W/ae/final"
   for m in dualdiff difix; do
+    run=$W/r-$h-$m
     for s in $(seq $SAVE $SAVE $((STEPS - 1))); do
-      d=$W/r-$h-$m/checkpoints/step-$(printf %07d $s)/refiner; complete $d && refs="$refs $m-$s=$d"; done
-    complete $W/r-$h-$m/final $W/r-$h-$m.log && refs="$refs $m-$STEPS=$W/r-$h-$m/final"
+      checkpoint_done $run $s && refs="$refs $m-$s=$run/checkpoints/step-$(printf %07d $s)/refiner"; done
+    run_finished $run && refs="$refs $m-$STEPS=$run/final"
   done
   ( $EV --triplets $W/fold-$h --refiners $refs --out-json $R/loso_$h.json --out-md $R/loso_$h.md --grid $R/grid_$h.jpg \
       --device cuda > $W/eval-$h.log 2>&1 || tail -5 $W/eval-$h.log; stamp "eval $h" ) &
 done
-# The all-scenes refiner's complete checkpoints in float16 (11.5 MB each; a file from $OUT may hold 16 MiB), one
+# The all-scenes refiner's complete checkpoints in float16 (8.7 MB each; a file from $OUT may hold 16 MiB), one
 # tar each: with log.txt, results.tgz and the 3 triplet tars, 8 files at most for SAVE = STEPS / 3.
-python3 - "$W/r-all-dualdiff" "$W/fp16" "$STEPS" <<'EOF'
+run=$W/r-all-dualdiff; exports=""
+run_finished $run && exports="final=$run/final"
+for s in $(seq $SAVE $SAVE $((STEPS - 1))); do  # the checkpoint of step STEPS is final/
+  checkpoint_done $run $s && exports="$exports step-$s=$run/checkpoints/step-$(printf %07d $s)/refiner"; done
+python3 - "$W/fp16" $exports <<'EOF'
 import sys, shutil
 from pathlib import Path
 from safetensors.torch import load_file, save_file
-src, out = Path(sys.argv[1]), Path(sys.argv[2])
-log = (src.parent / (src.name + ".log")).read_text()
-last = int(sys.argv[3])
-folders = [("final", src / "final")] if "weights in" in log else []
-folders += [(p.name, p / "refiner") for p in sorted((src / "checkpoints").glob("step-*"))
-            if (p / "trainer_state.pt").is_file() and int(p.name[5:]) != last]  # step == last is final/
-for name, folder in folders:
-    if True:
-        (out / name).mkdir(parents=True, exist_ok=True)
-        shutil.copy2(folder / "config.json", out / name / "config.json")
-        save_file({k: v.half() for k, v in load_file(folder / "model.safetensors").items()}, out / name / "model.safetensors")
+out = Path(sys.argv[1])
+for item in sys.argv[2:]:  # NAME=FOLDER of our refiner format
+    name, folder = item.split("=", 1)
+    (out / name).mkdir(parents=True, exist_ok=True)
+    shutil.copy2(Path(folder) / "config.json", out / name / "config.json")
+    save_file({k: v.half() for k, v in load_file(Path(folder) / "model.safetensors").items()}, out / name / "model.safetensors")
 EOF
 for d in $W/fp16/*; do [ -d $d ] && tar -cf $OUT/all_$(basename $d).tar -C $W/fp16 $(basename $d); done
 wait
