@@ -107,7 +107,13 @@ def plan(args: argparse.Namespace, work: Path) -> List[Step]:
     steps.append(Step("e", "fern at the paper's 60k schedule", [_harness(
         work / "e" / "fern-dualdiff3d-60k.jsonl", scene_of("fern"), ["dualdiff3d"], 80 if tiny else 60_000, args)],
         est_s=30 if tiny else 600))
-    return [s for s in steps if not args.only or s.name in args.only]
+    if args.methods:  # keep only the named methods' runs (harness steps); a step left with none is dropped
+        for step in steps:
+            step.commands = [c for c in step.commands if HARNESS not in c or c[c.index("--methods") + 1] in args.methods]
+        steps = [s for s in steps if s.commands]
+    if args.only:  # the named steps, in the order named (most valuable first for this call)
+        return sorted((s for s in steps if s.name in args.only), key=lambda s: args.only.index(s.name))
+    return steps
 
 
 def _pack(step_dir: Path, out: Path) -> None:
@@ -150,7 +156,10 @@ def run(args: argparse.Namespace) -> Dict[str, Dict]:
             if "--deadline-minutes" in cmd:  # the harness stops cleanly before the call's end
                 cmd[cmd.index("--deadline-minutes") + 1] = f"{max(left / 60 - 2.0, 0.5):.2f}"  # eval + pack after
             log = open(step_dir / f"cmd{i}.log", "w")
-            procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=_env()), log))
+            env = _env()
+            if "splatfacto" in cmd:  # its device-side assert (issue 26 item 5): synchronous launches name the kernel
+                env.update(CUDA_LAUNCH_BLOCKING="1", TORCH_SHOW_CPP_STACKTRACES="1")
+            procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=env), log))
         codes = []
         for proc, log in procs:
             try:
@@ -163,7 +172,7 @@ def run(args: argparse.Namespace) -> Dict[str, Dict]:
                                                          for i in range(len(procs)))
         record = {"what": step.what, "seconds": round(time.time() - t0, 1), "exit_codes": codes,
                   "shared_gpu": step.shared_gpu, **meta}
-        if finished:
+        if finished and not args.methods:  # a filtered step is not the whole step: no DONE, the next call resumes it
             (step_dir / DONE).write_text(json.dumps(record, indent=1) + "\n")
         record["status"] = "done" if finished else "partial"
         (step_dir / "step.json").write_text(json.dumps(record, indent=1) + "\n")
@@ -226,7 +235,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--data-root", type=Path, default=REPO / ".whl" / "data" / "llff", help="LLFF scenes (fern, flower)")
     p.add_argument("--deadline-minutes", type=float, default=8.5, help="stop starting work after this long")
     p.add_argument("--latency-budget-s", type=int, default=330, help="time budget of step a (refiner_latency.py)")
-    p.add_argument("--only", nargs="+", default=None, help="run only these steps (a s b c d e)")
+    p.add_argument("--only", nargs="+", default=None, help="run only these steps (a s b c d e), in this order")
+    p.add_argument("--methods", nargs="+", default=None, help="harness steps: run only these methods' rows")
     p.add_argument("--tiny", action="store_true", help="CPU dry run: tiny sizes, the sample scene")
     p.add_argument("--tiny-scene", default="sample", help="--tiny: scene folder name under --data-root")
     p.add_argument("--unpack", type=Path, default=None, help="extract the tars of this folder into --state-dir")
