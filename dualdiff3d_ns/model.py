@@ -207,13 +207,14 @@ class DualDiff3DModel(SplatfactoModel):
         return self.perceptual("alex")
 
     def perceptual_loss(self) -> torch.nn.Module:
-        """Differentiable LPIPS-alex (the ``lpips`` package) for the η·LPIPS term of pseudo-views; inputs in [0,1]."""
+        """Differentiable LPIPS-alex (the ``lpips`` package) for the η·LPIPS term of pseudo-views, as a per-pixel map
+        [B, 1, H, W] (spatial=True: its mean is the usual LPIPS), so that the term can be weighted by M."""
         if "loss_alex" not in self._perceptual:
             ensure_backbone("alexnet")
             import lpips
 
             with torch.random.fork_rng(devices=[]):  # as above: built on first use, at a step a resume cannot know
-                net = lpips.LPIPS(net="alex", verbose=False).to(self.device).eval()
+                net = lpips.LPIPS(net="alex", spatial=True, verbose=False).to(self.device).eval()
             for p in net.parameters():
                 p.requires_grad_(False)
             self._perceptual["loss_alex"] = net
@@ -341,7 +342,9 @@ class DualDiff3DModel(SplatfactoModel):
     # ------------------------------------------------------------------ losses
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         """Real views: splatfacto's (1-λ)·L1 + λ·D-SSIM. Pseudo-views of the RRO pool (batch has
-        ``confidence_mask`` M): L_refine = Σ_u M(u)·|I_refine − I_rend|₁ / Σ_u M(u) + η·LPIPS(I_refine, I_rend)."""
+        ``confidence_mask`` M): L_refine = Σ_u M(u)·|I_refine − I_rend|₁ / Σ_u M(u) + η·Σ_u M(u)·LPIPS_u / Σ_u M(u),
+        LPIPS_u the per-pixel LPIPS map (the paper writes η·LPIPS; weighting it by M too keeps the pixels CDW
+        zeroed out of every term)."""
         if "confidence_mask" not in batch:
             return super().get_loss_dict(outputs, batch, metrics_dict)
         target = self.get_gt_img(batch["image"])[..., :3]
@@ -353,7 +356,10 @@ class DualDiff3DModel(SplatfactoModel):
         eta = float(batch.get("lpips_weight", 0.0))
         if eta > 0:
             to_lpips = lambda im: im.permute(2, 0, 1)[None] * 2.0 - 1.0  # noqa: E731  [H,W,3] in [0,1] -> [1,3,H,W] in [-1,1]
-            loss["pseudo_lpips"] = weight * eta * self.perceptual_loss()(to_lpips(pred), to_lpips(target)).mean()
+            # Weighted by M like the L1: a pixel CDW does not trust pulls the scene towards the refiner by no term.
+            distance = self.perceptual_loss()(to_lpips(pred), to_lpips(target))[0, 0]  # [H, W]
+            m = mask.reshape(distance.shape)  # M is [H, W, 1] here
+            loss["pseudo_lpips"] = weight * eta * (m * distance).sum() / m.sum().clamp_min(1e-8)
         return loss
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:

@@ -140,7 +140,7 @@ def test_the_report_reads_records_without_importing_the_harness():
 
 
 def test_cpu_and_gpu_figures_get_their_own_sections_and_rows_name_their_validation_views(tmp_path):
-    guard = {"kept": "best", "final_psnr": 15.0, "best_psnr": 15.5, "best_step": 500}
+    guard = {"kept": "best", "final_score": 15.0, "best_score": 15.5, "best_step": 500}
     records = [
         _record("fern", 3, "dualdiff3d-plain", 0, 17.0, card="cpu", scale="cpu"),
         _record("fern", 3, "dualdiff3d-plain", 1, 17.4, card="cpu", scale="cpu"),

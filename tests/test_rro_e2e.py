@@ -85,8 +85,8 @@ def test_training_runs_refinement_rounds_and_logs_every_decision(trained):
     guards = [e for e in events if e["event"] == "final_guard"]
     assert len(guards) == 1 and summary["final_guard"] == {k: v for k, v in guards[0].items() if k != "event"}
     guard = guards[0]
-    assert guard["kept"] == ("best" if guard["final_psnr"] < guard["best_psnr"] else "final")
-    assert guard["best_psnr"] >= max(e["psnr"] for e in events if e["event"] == "validation" and e["step"] == 40)
+    assert guard["kept"] == ("best" if guard["final_score"] < guard["best_score"] else "final")
+    assert guard["best_score"] >= max(e["score"] for e in events if e["event"] == "validation" and e["step"] == 40)
 
 
 def test_tensorboard_shows_rounds_images_and_the_pseudo_view_loss(trained):

@@ -292,9 +292,9 @@ def test_final_guard_keeps_the_plain_scene_when_a_noise_refiner_made_it_worse():
     _train(loop, model, optimizers, range(1, 80))
     assert loop.rollbacks == 0 and loop.validation_psnr(model) < plain_psnr - 0.5  # the noise did its damage
     guard = loop.finish(80, model, optimizers)
-    assert guard["kept"] == "best" and guard["best_psnr"] >= plain_psnr > guard["final_psnr"]
+    assert guard["kept"] == "best" and guard["best_score"] >= plain_psnr > guard["final_score"]
     # Exactly a validated scene of the run (here the plain phase's end), and the optimizers follow it.
-    assert loop.validation_psnr(model) == pytest.approx(guard["best_psnr"], abs=1e-5)
+    assert loop.validation_psnr(model) == pytest.approx(guard["best_score"], abs=1e-5)
     if guard["best_step"] == 0:
         assert all(torch.equal(plain[k], v.detach()) for k, v in model.gauss_params.items())
     for name in plain:
@@ -313,7 +313,7 @@ def test_final_guard_keeps_a_final_scene_that_validates_better():
         model.gauss_params["features_dc"].sub_(0.5)  # ... that the rounds repaired
     final = _params(model)
     guard = loop.finish(80, model, optimizers)
-    assert guard["kept"] == "final" and guard["final_psnr"] > guard["best_psnr"]
+    assert guard["kept"] == "final" and guard["final_score"] > guard["best_score"]
     assert all(torch.equal(final[k], v.detach()) for k, v in model.gauss_params.items())
 
 

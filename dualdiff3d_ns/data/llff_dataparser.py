@@ -37,6 +37,7 @@ from dualdiff3d_ns.data.sparse_split import (
     check_images_readable,
     check_rotations,
     fit_world_to_views,
+    world_fit_indices,
     log_split,
     select_views,
     sparse_split_indices,
@@ -191,7 +192,7 @@ class LLFF(DataParser):
                 image_dir, names, factor // self._folder_factor(image_dir), (width, height), factor)
         poses, transform, scale = fit_world_to_views(
             torch.from_numpy(c2w).float(),
-            indices["train"],
+            world_fit_indices(indices, self.config.split, len(names)),
             orientation_method=self.config.orientation_method,
             center_method=self.config.center_method,
             auto_scale_poses=self.config.auto_scale_poses,

@@ -29,6 +29,7 @@ from dualdiff3d_ns.data.sparse_split import (
     check_rotations,
     compose_world_fit,
     fit_world_to_views,
+    world_fit_indices,
     log_split,
     refuse_rgb_copies,
     select_views,
@@ -120,7 +121,7 @@ class NerfstudioSparse(Nerfstudio):
 
         poses, transform, scale = fit_world_to_views(
             full.cameras.camera_to_worlds,
-            indices["train"],
+            world_fit_indices(indices, self.config.split, len(full.image_filenames)),
             orientation_method=self.config.orientation_method,
             center_method=self.config.center_method,
             auto_scale_poses=self.config.auto_scale_poses,

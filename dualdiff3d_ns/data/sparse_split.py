@@ -43,6 +43,7 @@ __all__ = [
     "ImageInfo",
     "log_split",
     "val_is_held_out",
+    "world_fit_indices",
 ]
 
 SPLITS = ("train", "val", "test")
@@ -69,6 +70,10 @@ class SparseSplitConfig:
     val_views: Optional[List[int]] = None
     """Explicit validation views (non-test, non-train image indices) instead of `num_val_views` spaced ones from
     the `validation` pool; e.g. the one view a leave-one-out run renders, so that it loads no other image."""
+    world_views: Optional[List[int]] = None
+    """Images whose cameras the world frame (orientation, centre, scale) is fitted to, instead of the training views
+    (non-test image indices). A benchmark teacher trained on many views sets the student's training views here, so
+    that both share one frame and a pose of the student is a pose of the teacher. None = the training views."""
 
 
 def _spaced(pool: Sequence[int], n: int) -> List[int]:
@@ -120,6 +125,15 @@ def sparse_split_indices(num_images: int, config: SparseSplitConfig) -> Dict[str
     val_pool = held_out if (config.validation == "held-out" and held_out) else train
     val = _spaced(val_pool, min(config.num_val_views, len(val_pool)))
     return {"train": sorted(train), "val": sorted(val), "test": test}
+
+
+def world_fit_indices(indices: Dict[str, List[int]], config: SparseSplitConfig, num_images: int) -> List[int]:
+    """The images the world frame is fitted to: `split.world_views` (checked: non-test indices) or the training views."""
+    if config.world_views is None:
+        return list(indices["train"])
+    allowed = [i for i in range(num_images) if i not in set(indices["test"])]
+    return _explicit_views("world_views", config.world_views, allowed,
+                           f"an image index in [0, {num_images}) that is not a test view")
 
 
 def val_is_held_out(indices: Dict[str, List[int]]) -> bool:

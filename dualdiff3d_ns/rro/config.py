@@ -97,6 +97,10 @@ class RROConfig:
     refiner_weights: Optional[Path] = None
     """Refiner checkpoint folder given to dualdiff3d_ns.refiner.load_refiner (None: its default). Referenced, never
     copied into scene checkpoints."""
+    refiner_plugin: Optional[str] = None
+    """"package.module:factory" of a refiner that is not a weights file, built as factory(rro_config, device) ->
+    Refiner, with rro.refiner_weights as its argument file (e.g. the benchmark's teacher,
+    dualdiff3d_ns.jobs.benchmarks.teacher:make_teacher_refiner). None: the refiner loaded from rro.refiner_weights."""
     check_refiner_at_setup: bool = True
     """Load the refiner once on the CPU at set-up and drop it, so that unreadable or mismatched weights stop the run
     before the first iteration instead of at the first round (costs one extra load: seconds for the default, up to a
@@ -128,6 +132,11 @@ class RROConfig:
     has such views, else train. The test split is never used."""
     leave_one_out_index: int = 0
     """validation_views=leave-one-out: index (in the training split) of the withheld view."""
+    validation_lpips_db: float = 10.0
+    """Validation (rollback and final guard) compares a score, PSNR − this · LPIPS-alex (dB per LPIPS unit), so a
+    scene that keeps its PSNR but blurs counts as worse. Not in the paper (PSNR only: 0). 10 dB per unit makes the
+    0.01 LPIPS and 0.1 dB a benchmark allows as "no worse" the same size, i.e. neither metric may be traded for a
+    larger loss in the other."""
     rollback_patience: int = ROLLBACK_PATIENCE
     """Consecutive validations that fail to beat the round's best PSNR before rolling back (paper: 3)."""
     rollback_min_delta: float = 0.0
@@ -160,11 +169,16 @@ class RROConfig:
             raise RROConfigError(f"rro.num_refine_samples must be >= 1, got {self.num_refine_samples}")
         if self.refine_batch_size < 1:
             raise RROConfigError(f"rro.refine_batch_size must be >= 1, got {self.refine_batch_size}")
+        if self.validation_lpips_db < 0:
+            raise RROConfigError(f"rro.validation_lpips_db must be >= 0, got {self.validation_lpips_db}")
         if self.lpips_weight < 0 or self.pseudo_view_loss_weight < 0:
             raise RROConfigError("rro.lpips_weight and rro.pseudo_view_loss_weight must be >= 0")
         if self.validation_views not in ("auto", "held-out", "train", "leave-one-out"):
             raise RROConfigError(
                 f"rro.validation_views must be auto, held-out, train or leave-one-out, got {self.validation_views!r}"
             )
+        if self.refiner_plugin is not None and (self.refiner_plugin.count(":") != 1 or
+                                                 not all(self.refiner_plugin.split(":"))):
+            raise RROConfigError(f"rro.refiner_plugin must be 'package.module:factory', got {self.refiner_plugin!r}")
         if self.refiner_mode not in REFINER_MODES:
             raise RROConfigError(f"rro.refiner_mode must be one of {REFINER_MODES}, got {self.refiner_mode!r}")

@@ -33,10 +33,14 @@ from dualdiff3d_ns.rro.cdw import ConfidenceWeighting, CDWResult
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 from dualdiff3d_ns.rro.psf import PSFCandidates, make_sampler
-from dualdiff3d_ns.rro.refiner_protocol import Refiner
+from dualdiff3d_ns.rro.refiner_protocol import Refiner, wants_cameras
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.rro.rollback import RollbackCache
 from dualdiff3d_ns.rro.schedule import RROSchedule, ValidationMonitor
+
+
+LPIPS_MIN_SIZE = 32
+"""Smallest image side LPIPS-alex can take (its pooling stack); smaller validation views are scored by PSNR alone."""
 
 
 class NonFiniteRefinement(DualDiff3DError, RuntimeError):
@@ -216,24 +220,41 @@ class RROLoop:
 
     # ------------------------------------------------------------------ validation and rollback
     @torch.no_grad()
-    def validation_psnr(self, model) -> float:
-        """Mean PSNR of the current scene on the validation views (never the test split)."""
-        values = []
+    def validation_metrics(self, model) -> Dict[str, float]:
+        """Mean PSNR and LPIPS of the current scene on the validation views (never the test split), and the score
+        the rollback and the final guard compare: PSNR − rro.validation_lpips_db · LPIPS (dB)."""
+        values, perceptual = [], []
+        weight = self.config.validation_lpips_db
         with eval_mode(model):
             background = model.background_color.to(model.device)  # what eval renders composite over
             for i, image in enumerate(self.validation_views.images):
                 out = model.get_outputs_for_camera(self.validation_views.cameras[i : i + 1].to(model.device))
-                values.append(psnr(out["rgb"], to_float_rgb(image.to(model.device), background)))
-        return float(sum(values) / len(values))
+                gt = to_float_rgb(image.to(model.device), background)
+                values.append(psnr(out["rgb"], gt))
+                if weight > 0 and min(gt.shape[:2]) >= LPIPS_MIN_SIZE:
+                    to_batch = lambda im: im.permute(2, 0, 1)[None].clamp(0, 1)  # noqa: E731
+                    perceptual.append(float(model.perceptual("alex")(to_batch(out["rgb"]), to_batch(gt))))
+        metrics = {"psnr": float(sum(values) / len(values))}
+        metrics["lpips"] = float(sum(perceptual) / len(perceptual)) if perceptual else float("nan")
+        metrics["score"] = metrics["psnr"] - (weight * metrics["lpips"] if perceptual else 0.0)
+        return metrics
+
+    def validation_psnr(self, model) -> float:
+        """The validation score (PSNR − rro.validation_lpips_db · LPIPS; plain PSNR when that weight is 0)."""
+        return self.validation_metrics(model)["score"]
 
     def _validate(self, step: int, model, optimizers, round_start: bool) -> None:
-        value = self.validation_psnr(model)
+        metrics = self.validation_metrics(model)
+        value = metrics["score"]
         self.validation_curve.append((int(step), value))
-        writer.put_scalar(name="RRO/validation_psnr", scalar=value, step=step)
+        writer.put_scalar(name="RRO/validation_psnr", scalar=metrics["psnr"], step=step)
+        writer.put_scalar(name="RRO/validation_score", scalar=value, step=step)
         verdict = self.monitor.update(value)
-        self._log({"event": "validation", "step": step, "psnr": value, "verdict": verdict, "views": self.validation_mode})
+        self._log({"event": "validation", "step": step, "psnr": metrics["psnr"], "lpips": metrics["lpips"],
+                   "score": value, "verdict": verdict, "views": self.validation_mode})
         if verdict != "idle":
-            CONSOLE.log(f"[RRO] step {step}: validation PSNR {value:.2f} dB ({self.validation_mode} views) -> {verdict}")
+            CONSOLE.log(f"[RRO] step {step}: validation PSNR {metrics['psnr']:.2f} dB, LPIPS {metrics['lpips']:.3f}, "
+                        f"score {value:.2f} ({self.validation_mode} views) -> {verdict}")
         if verdict == "rollback":
             self._rollback(step, model, optimizers)  # the baseline becomes the cached scene's PSNR
         elif round_start:
@@ -286,18 +307,24 @@ class RROLoop:
         self._device = model.device
         value = self.validation_psnr(model)
         best = self.best.rollback_state
-        keep_best = value < self.best_psnr
+        # A run whose every candidate was refused never trained on a pseudo-view: it IS the plain run of its seed, so
+        # it is kept as it is, whatever an earlier validation of that same training scored.
+        accepted = sum(h["accepted"] for h in self.history)
+        keep_best = value < self.best_psnr and accepted > 0
         if keep_best:
             self.cache.rollback_state = None  # the round cache may be the same dict; nothing may restore it later
             self.best.restore(model.gauss_params, optimizers, model.strategy_state)
-        self.guard = {"step": int(step), "final_psnr": value, "best_psnr": self.best_psnr, "best_step": int(best["step"]),
-                      "kept": "best" if keep_best else "final", "views": self.validation_mode}
+        self.guard = {"step": int(step), "final_score": value, "best_score": self.best_psnr, "best_step": int(best["step"]),
+                      "kept": "best" if keep_best else "final", "views": self.validation_mode,
+                      "score": "psnr - %g * lpips" % self.config.validation_lpips_db,
+                      "accepted_views": accepted}
         self._log({"event": "final_guard", **self.guard})
         writer.put_scalar(name="RRO/final_guard_kept_best", scalar=float(keep_best), step=step)
         kept, style = (f"step {best['step']}'s", "bold yellow") if keep_best else ("the last", "bold")
         CONSOLE.print(
-            f"[{style}][RRO] final guard: the last scene validates at {value:.2f} dB, the best earlier one (step "
-            f"{best['step']}) at {self.best_psnr:.2f} dB ({self.validation_mode} views) -> kept {kept}"
+            f"[{style}][RRO] final guard: the last scene validates at {value:.2f}, the best earlier one (step "
+            f"{best['step']}) at {self.best_psnr:.2f} (score PSNR − {self.config.validation_lpips_db:g}·LPIPS, "
+            f"{self.validation_mode} views; {accepted} pseudo-views accepted) -> kept {kept}"
         )
         return self.guard
 
@@ -382,7 +409,8 @@ class RROLoop:
                 refs = torch.stack([self._fit(train_rgb[int(cands.reference_indices[i])], low.shape[-2:]) for i in batch])
                 if not bool(torch.isfinite(low).all()):
                     raise NonFiniteRefinement("non-finite render of a PSF camera")
-                samples = self.refiner.refine(low, refs, num_samples=cfg.num_refine_samples, generator=ref_gen)
+                extra = {"cameras": cams[torch.tensor(batch)]} if wants_cameras(self.refiner) else {}
+                samples = self.refiner.refine(low, refs, num_samples=cfg.num_refine_samples, generator=ref_gen, **extra)
                 if not bool(torch.isfinite(samples).all()):
                     raise NonFiniteRefinement("non-finite refiner output")
                 for b, i in enumerate(batch):
@@ -453,6 +481,7 @@ class RROLoop:
             "round": round_idx, "step": int(step), "view": int(i),
             "anchor": idx[int(cands.anchor_indices[i])], "partner": idx[int(cands.partner_indices[i])],
             "t": float(cands.t[i]), "reference": idx[int(cands.reference_indices[i])],
+            "position": [round(float(v), 5) for v in cands.camera_to_worlds[i, :3, 3]],
             "pixels": int(result.m.numel()), **result.decision.to_dict(),
         }
 

@@ -5,11 +5,13 @@ refiner package. It turns rro.refiner_weights, rro.refiner_mode and the rro.refi
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
-from typing import Union
+from typing import Callable, Union
 
 import torch
 
+from dualdiff3d_ns.torch_utils import preserved_rng
 from dualdiff3d_ns.refiner import DualDiffConfig, RefinerConfigError, load_refiner, looks_like_hub_id
 from dualdiff3d_ns.rro.config import RefinerOptions, RROConfig, RROConfigError
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
@@ -38,8 +40,26 @@ def check_refiner_weights(config: RROConfig) -> None:
         make_refiner(config, "cpu")  # every file read and fitted to its layout, then dropped; the round loads it again
 
 
+def plugin_factory(spec: str) -> Callable[[RROConfig, Union[torch.device, str]], Refiner]:
+    """The factory named by rro.refiner_plugin ("package.module:factory"), imported by name: the loop's rooms never
+    import what a plugin is built from (a benchmark instrument lives in jobs/, above them)."""
+    module_name, attribute = spec.split(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), attribute)
+    except (ImportError, AttributeError) as err:
+        raise RROConfigError(f"rro.refiner_plugin={spec}: cannot import it ({type(err).__name__}: {err})") from None
+    if not callable(factory):
+        raise RROConfigError(f"rro.refiner_plugin={spec}: not callable")
+    return factory
+
+
 def make_refiner(config: RROConfig, device: Union[torch.device, str]) -> Refiner:
-    """The refiner of the RRO loop, in eval mode: load_refiner(rro.refiner_weights, mode=rro.refiner_mode, **options)."""
-    refiner = load_refiner(config.refiner_weights, device=device, mode=config.refiner_mode,
-                           **config.refiner.load_arguments())
-    return refiner.eval()
+    """The refiner of the RRO loop, in eval mode: rro.refiner_plugin's factory(config, device) when one is named,
+    else load_refiner(rro.refiner_weights, mode=rro.refiner_mode, **options)."""
+    with preserved_rng():  # a refiner's random init must not shift training's draws (paired runs stay paired)
+        if config.refiner_plugin is not None:
+            refiner = plugin_factory(config.refiner_plugin)(config, device)
+        else:
+            refiner = load_refiner(config.refiner_weights, device=device, mode=config.refiner_mode,
+                                   **config.refiner.load_arguments())
+    return refiner.eval() if hasattr(refiner, "eval") else refiner

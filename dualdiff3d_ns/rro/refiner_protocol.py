@@ -3,7 +3,13 @@
 The loop renders I_low for a batch of PSF cameras, pairs each with its closest training view, and asks for K
 refinements of each; it never touches the refiner's modules, dtype or device (inputs and outputs are float images
 on the render's device). Anything with this `refine` is a refiner: the DualDiff / Difix-mode model that
-`dualdiff3d_ns.rro.refiner_factory.make_refiner` loads, or a small fake in a test.
+`dualdiff3d_ns.rro.refiner_factory.make_refiner` loads, a benchmark instrument built by `rro.refiner_plugin` (the
+teacher of `dualdiff3d_ns.jobs.benchmarks.teacher`), or a small fake in a test.
+
+Cameras. A refiner that needs to know where each novel view was rendered from (the benchmark's teacher renders
+its own scene there) says so with a class attribute ``wants_cameras = True``; the loop then also passes
+``cameras=`` (the batch's nerfstudio `Cameras`, in the run's world frame). Every other refiner is called exactly as
+before. This is the smallest widening of the seam: an opt-in keyword, no new type the loop must know.
 """
 
 from __future__ import annotations
@@ -29,3 +35,8 @@ class Refiner(Protocol):
         their variance is C_var's σ².
         """
         ...
+
+
+def wants_cameras(refiner: Refiner) -> bool:
+    """Whether the loop passes ``cameras=`` to this refiner's `refine` (its opt-in class attribute)."""
+    return bool(getattr(refiner, "wants_cameras", False))

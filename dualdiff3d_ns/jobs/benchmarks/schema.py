@@ -55,6 +55,73 @@ METHODS: Dict[str, BenchmarkMethod] = {
     "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
 }
 """Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
+
+# ------------------------------------------------------------------------------------------- the teacher instrument
+TEACHER = "teacher"
+"""The teacher run of a scene and seed (teacher.py): plain 3DGS on every non-test view in the student's world frame."""
+TEACHER_PLUGIN = "dualdiff3d_ns.jobs.benchmarks.teacher:make_teacher_refiner"
+TEACHER_PREFIX = "dualdiff3d-teacher"
+"""Teacher-fed rows: dualdiff3d-teacher (s = 0), dualdiff3d-teacher-nocdw (s = 0, M = 1),
+dualdiff3d-teacher-<corruption>-<s> (e.g. dualdiff3d-teacher-blend-0.5) and dualdiff3d-teacher-refiner (the default
+refiner, scored against the teacher)."""
+TEACHER_STRENGTHS = (0.25, 0.5, 1.0)
+"""Corruption strengths of the teacher table (s = 0 is the dualdiff3d-teacher row)."""
+TEACHER_CORRUPTIONS = ("blend", "colour", "noise", "patches")
+
+
+@dataclass(frozen=True)
+class TeacherRow:
+    """What a teacher-fed row name means."""
+
+    corruption: str
+    strength: float
+    cdw: bool = True
+
+
+def teacher_row(name: str) -> "TeacherRow | None":
+    """The TeacherRow of a dualdiff3d-teacher... method name, None for any other name."""
+    if name == TEACHER_PREFIX:
+        return TeacherRow("none", 0.0)
+    if name == f"{TEACHER_PREFIX}-nocdw":
+        return TeacherRow("none", 0.0, cdw=False)
+    if name == f"{TEACHER_PREFIX}-refiner":
+        return TeacherRow("refiner", 0.0)
+    if not name.startswith(TEACHER_PREFIX + "-"):
+        return None
+    kind, _, strength = name[len(TEACHER_PREFIX) + 1:].rpartition("-")
+    try:
+        value = float(strength)
+    except ValueError:
+        value = -1.0
+    if kind not in TEACHER_CORRUPTIONS or not 0.0 <= value <= 1.0:
+        raise BenchmarkError(f"method {name!r}: expected {TEACHER_PREFIX}[-nocdw|-refiner|-<corruption>-<s>], "
+                             f"corruption one of {TEACHER_CORRUPTIONS}, s in [0, 1]")
+    return TeacherRow(kind, value)
+
+
+def teacher_method(name: str) -> "BenchmarkMethod | None":
+    """The benchmark method of a teacher-fed row or of the teacher run itself (None for other names)."""
+    if name == TEACHER:
+        return BenchmarkMethod("dualdiff3d-plain", "teacher (every non-test view)")
+    row = teacher_row(name)
+    if row is None:
+        return None
+    if row.corruption == "refiner":
+        label = "default refiner (scored by the teacher)"
+    elif row.corruption == "none":
+        label = "teacher" + ("" if row.cdw else ", CDW off")
+    else:
+        label = f"teacher + {row.corruption} {row.strength:g}"
+    return BenchmarkMethod("dualdiff3d", label, {f"{RRO}.refiner_mode": "dualdiff", f"{RRO}.refiner_plugin": TEACHER_PLUGIN,
+                                                 f"{RRO}.cdw.enabled": row.cdw})
+
+
+def teacher_table_methods() -> Tuple[str, ...]:
+    """Every row of the teacher table, in order (issue 21): the teacher with CDW on and off, each corruption at each
+    strength, the default refiner."""
+    return (TEACHER_PREFIX, f"{TEACHER_PREFIX}-nocdw",
+            *(f"{TEACHER_PREFIX}-{k}-{s:g}" for k in TEACHER_CORRUPTIONS for s in TEACHER_STRENGTHS),
+            f"{TEACHER_PREFIX}-refiner")
 MAIN_METHODS = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d")
 """The three columns of the paper's main table, in its order."""
 BASE_OF = {"dualdiff3d": "dualdiff3d-plain", "dualdiff3d-trainval": "dualdiff3d-plain",
@@ -181,3 +248,7 @@ def append_record(path: Path, record: Mapping[str, Any]) -> None:
         f.write(json.dumps(record, sort_keys=True) + "\n")
         f.flush()
         os.fsync(f.fileno())
+
+
+BASE_OF.update({m: "dualdiff3d-plain" for m in teacher_table_methods()})
+

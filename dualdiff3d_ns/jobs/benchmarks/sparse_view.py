@@ -44,7 +44,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
+import numpy as np
+
 from dualdiff3d_ns import checkpoints
+from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.config_fields import get_field, has_field
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
@@ -63,6 +66,9 @@ from .schema import (
     PAPER_VIEWS,
     RRO,
     SCHEMA_VERSION,
+    TEACHER,
+    teacher_method,
+    teacher_row,
     BenchmarkError,
     BenchmarkMethod,
     append_record,
@@ -88,6 +94,9 @@ def resolve_method(name: str) -> BenchmarkMethod:
     """The benchmark method called `name`: an entry of METHODS, else a preset, else a registered nerfstudio method."""
     if name in METHODS:
         return METHODS[name]
+    teacher = teacher_method(name)
+    if teacher is not None:
+        return teacher
     if find_preset(name) is not None:
         return BenchmarkMethod(name, name)
     return BenchmarkMethod(name, name)  # a registered method (splatfacto, ...): checked when its config is built
@@ -426,6 +435,20 @@ class PlannedRun:
         return f"{self.run.views}v-s{self.run.seed}-{self.config_hash}"
 
 
+def teacher_split(run: Run) -> Dict[str, Any]:
+    """The teacher run's split fields: every non-test image trains, the world frame is the student's (its `views`
+    spaced training views), so the two share one frame."""
+    num_images = int(np.load(run.scene / "poses_bounds.npy").shape[0])
+    student = sparse_split_indices(num_images, SparseSplitConfig(num_train_views=run.views))
+    non_test = num_images - len(student["test"])
+    return {f"{DATAPARSER}.split.num_train_views": non_test, f"{DATAPARSER}.split.world_views": student["train"]}
+
+
+def teacher_spec_path(run: Run, settings: Settings) -> Path:
+    """Where the teacher spec of a teacher-fed run is written (its quality log sits beside it)."""
+    return (settings.runs_dir / "teacher_specs" / f"{run.run_id}.json").resolve()
+
+
 def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> PlannedRun:
     method = resolve_method(run.method)
     if run.method not in config_cache:
@@ -435,10 +458,14 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     overrides: Dict[str, Any] = dict(method.overrides)
     overrides.update(settings.schedule.overrides(config))
     overrides[f"{DATAPARSER}.split.num_train_views"] = run.views
+    if run.method == TEACHER:
+        overrides.update(teacher_split(run))
+    if teacher_row(run.method) is not None:
+        overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, settings))
     overrides["machine.seed"] = run.seed
     if has_rro:
         overrides[f"{RRO}.seed"] = run.seed
-        if settings.refiner_weights is not None:
+        if settings.refiner_weights is not None and teacher_row(run.method) is None:
             overrides[f"{RRO}.refiner_weights"] = settings.refiner_weights
     if settings.downscale_factor is not None:
         overrides[f"{DATAPARSER}.downscale_factor"] = settings.downscale_factor
@@ -452,6 +479,51 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     identity = {"base": Path(method.base).name, "scene": run.scene_name, "overrides": overrides}
     digest = hashlib.sha1(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:8]
     return PlannedRun(run, method, overrides, digest, method_name=config.method_name)
+
+
+def teacher_runs(planned: Sequence[PlannedRun], settings: Settings, configs: Dict[str, Any]) -> Dict[str, PlannedRun]:
+    """The teacher run of every teacher-fed row, by the row's run_id (same scene, views, seed and settings)."""
+    out = {}
+    for p in planned:
+        if teacher_row(p.run.method) is not None:
+            out[p.run.run_id] = plan_run(Run(p.run.scene, p.run.views, TEACHER, p.run.seed), settings, configs)
+    return out
+
+
+def write_teacher_spec(planned: PlannedRun, teacher: PlannedRun, settings: Settings) -> Path:
+    """The spec file a teacher-fed run's rro.refiner_weights names; a fresh training starts a fresh quality log."""
+    from .teacher import TeacherSpec
+
+    row = teacher_row(planned.run.method)
+    path = teacher_spec_path(planned.run, settings)
+    quality = path.with_suffix(".quality.jsonl")
+    if training_state(run_dir_of(planned, settings), settings.schedule.resolved()["iterations"] - 1)[0] == "fresh":
+        quality.unlink(missing_ok=True)
+    spec = TeacherSpec(teacher_config=(run_dir_of(teacher, settings) / "config.yml").resolve(),
+                       corruption=row.corruption, strength=row.strength, refiner_weights=settings.refiner_weights,
+                       quality_log=quality)
+    return spec.save(path)
+
+
+def teacher_candidates(run_dir: Path, quality_log: Path) -> List[Dict[str, Any]]:
+    """Every candidate view of a teacher-fed run: the loop's decision (rro_log.jsonl) joined by camera position with
+    the teacher's score of it (PSNR of I_refine and of I_low against the teacher's render)."""
+    from .teacher import read_quality
+
+    scores: Dict[Tuple[float, ...], Dict[str, Any]] = {}
+    for line in read_quality(quality_log):
+        scores[tuple(line["position"])] = line  # a round repeated after a resume: its latest score
+    out = []
+    log = run_dir / "rro_log.jsonl"
+    events = [json.loads(x) for x in log.read_text().splitlines() if x.strip()] if log.is_file() else []
+    for e in events:
+        if e.get("event") != "decision":
+            continue
+        score = scores.get(tuple(e.get("position", ())), {})
+        out.append({"round": e["round"], "view": e["view"], "accepted": bool(e["accepted"]),
+                    "mean_confidence": e["mean_confidence"], "kept_fraction": e["kept_fraction"],
+                    "refined_psnr": score.get("refined_psnr"), "low_psnr": score.get("low_psnr")})
+    return out
 
 
 def check_common_overrides(common: Mapping[str, Any], configs: Mapping[str, Any]) -> None:
@@ -681,7 +753,7 @@ def read_rro_summary(run_dir: Path) -> Dict[str, Any]:
         "rejected_views": int(summary.get("rejected_views", 0)),
         # Which real views the rollback (and the final guard) validated on: the table labels each row with it.
         "validation_views": summary.get("validation_views"),
-        # What the final guard compared and kept ({"kept": "final" | "best", "final_psnr", "best_psnr", ...}).
+        # What the final guard compared and kept ({"kept": "final" | "best", "final_score", "best_score", ...}).
         "final_guard": summary.get("final_guard"),
         "refiner_mode": summary.get("refiner_mode"),
         # None: the package's default weights (a tiny random-weight refiner until real DualDiff weights ship).
@@ -752,12 +824,35 @@ def collect(
         # nerfstudio logs the scalar on a CPU too (as 0): only a CUDA card has a peak.
         "peak_gpu_mb": None if peak is None or env["card"] == "cpu" else round(peak, 1),
         **read_rro_summary(run_dir),
+        **teacher_fields(planned, run_dir, settings),
         "cdw_step": events["cdw_step"],
         "images": images,
         **env,
         "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     return record
+
+
+def teacher_fields(planned: PlannedRun, run_dir: Path, settings: Settings) -> Dict[str, Any]:
+    """A teacher-fed row's extra fields: what the teacher handed the loop and how CDW judged it."""
+    row = teacher_row(planned.run.method)
+    if row is None:
+        return {}
+    quality = teacher_spec_path(planned.run, settings).with_suffix(".quality.jsonl")
+    candidates = teacher_candidates(run_dir, quality)
+    scored = [c for c in candidates if c["refined_psnr"] is not None]
+    accepted = [c for c in candidates if c["accepted"]]
+    mean = lambda xs: round(sum(xs) / len(xs), 4) if xs else None  # noqa: E731
+    return {"teacher": {
+        "corruption": row.corruption, "strength": row.strength, "cdw": row.cdw,
+        # inf (the teacher itself, s = 0) is recorded as None: JSON has no infinity
+        "pseudo_psnr": mean([c["refined_psnr"] for c in scored]) if all(
+            math.isfinite(c["refined_psnr"]) for c in scored) else None,
+        "low_psnr": mean([c["low_psnr"] for c in scored]),
+        "kept_fraction": mean([c["kept_fraction"] for c in accepted]),
+        "candidates": [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in c.items()}
+                       for c in candidates],
+    }}
 
 
 def error_record(planned: PlannedRun, settings: Settings, env: Dict[str, Any], message: str) -> Dict[str, Any]:
@@ -806,10 +901,15 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
     commit, dirty = (settings.git_commit, None) if settings.git_commit else git_commit()
     env = {"git_commit": commit, "git_dirty": dirty, "card": card_name(), "host": platform.node(),
            "python": platform.python_version()}
+    teachers = teacher_runs(planned, settings, configs)
     todo = pending(planned, previous)
     if settings.jobs > 1:
         todo = longest_first(todo)
-    print(f"[sparse-view] {len(planned)} runs, {len(planned) - len(todo)} already in {settings.out}, "
+    # The teacher runs the teacher-fed rows read train first (each once per scene, seed and schedule).
+    needed = {t.run.run_id: t for p in todo if teacher_row(p.run.method) is not None
+              for t in [teachers[p.run.run_id]]}
+    todo = pending(list(needed.values()), previous) + todo
+    print(f"[sparse-view] {len(planned)} runs, {len(planned) + len(needed) - len(todo)} already in {settings.out}, "
           f"{len(todo)} to do; schedule {settings.schedule.resolved()}; card {env['card']}; commit {commit}", flush=True)
     if settings.dry_run:
         for i, p in enumerate(todo, start=1):
@@ -826,6 +926,11 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
         if out_of_time.is_set():
             return None
         try:
+            if teacher_row(p.run.method) is not None:
+                teacher = teachers[p.run.run_id]
+                if not (run_dir_of(teacher, settings) / "config.yml").is_file():
+                    raise RuntimeError(f"its teacher run {teacher.run.run_id} did not finish")
+                write_teacher_spec(p, teacher, settings)
             print(f"{head}: training", flush=True)
             run_dir = train(p, settings)
             if settings.deadline is not None and time.time() >= settings.deadline + EVAL_GRACE_S:
@@ -847,9 +952,13 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
             new.append(record)
         return record
 
-    # Runs are independent processes: --jobs of them at once (threads only wait on their subprocess).
-    with ThreadPoolExecutor(max_workers=settings.jobs) as pool:
-        list(pool.map(lambda item: one(*item), enumerate(todo, start=1)))
+    # Runs are independent processes: --jobs of them at once (threads only wait on their subprocess); teacher runs
+    # first, all of them finished before a row that reads one starts.
+    first = [(i, p) for i, p in enumerate(todo, start=1) if p.run.method == TEACHER]
+    rest = [(i, p) for i, p in enumerate(todo, start=1) if p.run.method != TEACHER]
+    for phase in (first, rest):
+        with ThreadPoolExecutor(max_workers=settings.jobs) as pool:
+            list(pool.map(lambda item: one(*item), phase))
     errors = sum(1 for r in new if r["status"] != "ok")
     return new, errors, out_of_time.is_set()
 
