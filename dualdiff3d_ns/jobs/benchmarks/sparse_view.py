@@ -908,7 +908,7 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
     # The teacher runs the teacher-fed rows read train first (each once per scene, seed and schedule).
     needed = {t.run.run_id: t for p in todo if teacher_row(p.run.method) is not None
               for t in [teachers[p.run.run_id]]}
-    todo = pending(list(needed.values()), previous) + todo
+    todo = pending(list(needed.values()), previous) + todo  # teachers first: the first phase starts with them
     print(f"[sparse-view] {len(planned)} runs, {len(planned) + len(needed) - len(todo)} already in {settings.out}, "
           f"{len(todo)} to do; schedule {settings.schedule.resolved()}; card {env['card']}; commit {commit}", flush=True)
     if settings.dry_run:
@@ -952,10 +952,10 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
             new.append(record)
         return record
 
-    # Runs are independent processes: --jobs of them at once (threads only wait on their subprocess); teacher runs
-    # first, all of them finished before a row that reads one starts.
-    first = [(i, p) for i, p in enumerate(todo, start=1) if p.run.method == TEACHER]
-    rest = [(i, p) for i, p in enumerate(todo, start=1) if p.run.method != TEACHER]
+    # Runs are independent processes: --jobs of them at once (threads only wait on their subprocess); the teacher
+    # runs and every row that needs no teacher first, so each teacher has finished before a row that reads it starts.
+    first = [(i, p) for i, p in enumerate(todo, start=1) if teacher_row(p.run.method) is None]
+    rest = [(i, p) for i, p in enumerate(todo, start=1) if teacher_row(p.run.method) is not None]
     for phase in (first, rest):
         with ThreadPoolExecutor(max_workers=settings.jobs) as pool:
             list(pool.map(lambda item: one(*item), phase))
