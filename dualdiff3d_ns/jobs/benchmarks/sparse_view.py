@@ -431,6 +431,11 @@ class PlannedRun:
     or a benchmark method's base, e.g. dualdiff3d for the Difix-mode row."""
 
     @property
+    def iterations(self) -> int:
+        """Training iterations of this run (the schedule's; a teacher run trains TEACHER_ITERATIONS_FACTOR times longer)."""
+        return int(self.overrides["max_num_iterations"])
+
+    @property
     def stamp(self) -> str:
         return f"{self.run.views}v-s{self.run.seed}-{self.config_hash}"
 
@@ -444,9 +449,31 @@ def teacher_split(run: Run) -> Dict[str, Any]:
     return {f"{DATAPARSER}.split.num_train_views": non_test, f"{DATAPARSER}.split.world_views": student["train"]}
 
 
-def teacher_spec_path(run: Run, settings: Settings) -> Path:
-    """Where the teacher spec of a teacher-fed run is written (its quality log sits beside it)."""
-    return (settings.runs_dir / "teacher_specs" / f"{run.run_id}.json").resolve()
+TEACHER_ITERATIONS_FACTOR = 3
+"""A teacher run trains this many times the schedule's iterations (densifying twice as long): its renders must be a
+clearly better source than the student's own. At the CPU scale's 600 iterations a 17-view fern teacher reached
+18.3 dB but LPIPS 0.53, blurrier than the 3-view student (0.35)."""
+
+
+def teacher_schedule(config: Any, schedule: Schedule, overrides: Mapping[str, Any]) -> Dict[str, Any]:
+    """The teacher run's schedule fields: TEACHER_ITERATIONS_FACTOR times the student's iterations, the position
+    learning rate decaying over all of them, densification stopped twice as late as the student's (`overrides`:
+    the run's fields so far)."""
+    n = TEACHER_ITERATIONS_FACTOR * schedule.resolved()["iterations"]
+    out: Dict[str, Any] = {"max_num_iterations": n}
+    for group in ("means", "camera_opt"):
+        if get_field(config, f"optimizers.{group}.scheduler", None) is not None:
+            out[f"optimizers.{group}.scheduler.max_steps"] = n
+    split = overrides.get("pipeline.model.stop_split_at", get_field(config, "pipeline.model.stop_split_at", None))
+    if split is not None:
+        out["pipeline.model.stop_split_at"] = min(2 * int(split), n)
+    return out
+
+
+def teacher_spec_path(run: Run, teacher: "PlannedRun", settings: Settings) -> Path:
+    """Where the teacher spec of a teacher-fed run is written (its quality log beside it); named by the teacher's
+    config hash too, so that another teacher makes another row."""
+    return (settings.runs_dir / "teacher_specs" / f"{run.run_id}-{teacher.config_hash}.json").resolve()
 
 
 def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> PlannedRun:
@@ -461,7 +488,8 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     if run.method == TEACHER:
         overrides.update(teacher_split(run))
     if teacher_row(run.method) is not None:
-        overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, settings))
+        teacher = plan_run(Run(run.scene, run.views, TEACHER, run.seed), settings, config_cache)
+        overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, teacher, settings))
     overrides["machine.seed"] = run.seed
     if has_rro:
         overrides[f"{RRO}.seed"] = run.seed
@@ -472,6 +500,8 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     for dotted, value in settings.common.items():
         if has_field(config, dotted):
             overrides[dotted] = value
+    if run.method == TEACHER:  # after --set: the teacher's own length and densification window win
+        overrides.update(teacher_schedule(config, settings.schedule, overrides))
     for dotted in overrides:
         if not has_field(config, dotted):
             hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
@@ -495,9 +525,9 @@ def write_teacher_spec(planned: PlannedRun, teacher: PlannedRun, settings: Setti
     from .teacher import TeacherSpec
 
     row = teacher_row(planned.run.method)
-    path = teacher_spec_path(planned.run, settings)
+    path = Path(planned.overrides[f"{RRO}.refiner_weights"])
     quality = path.with_suffix(".quality.jsonl")
-    if training_state(run_dir_of(planned, settings), settings.schedule.resolved()["iterations"] - 1)[0] == "fresh":
+    if training_state(run_dir_of(planned, settings), planned.iterations - 1)[0] == "fresh":
         quality.unlink(missing_ok=True)
     spec = TeacherSpec(teacher_config=(run_dir_of(teacher, settings) / "config.yml").resolve(),
                        corruption=row.corruption, strength=row.strength, refiner_weights=settings.refiner_weights,
@@ -546,7 +576,7 @@ def train_command(planned: PlannedRun, settings: Settings, resume_from: Optional
     extra: List[str] = []
     if resume_from is not None:
         # nerfstudio trains max_num_iterations MORE steps after the loaded one: ask for what is left.
-        overrides["max_num_iterations"] = settings.schedule.resolved()["iterations"] - (resume_from + 1)
+        overrides["max_num_iterations"] = planned.iterations - (resume_from + 1)
         extra = ["--load_dir", str(run_dir_of(planned, settings) / "nerfstudio_models")]
     top, dataparser = flag_tokens(overrides)
     return [
@@ -652,7 +682,7 @@ def training_state(run_dir: Path, last: int) -> Tuple[str, Optional[int]]:
 def train(planned: PlannedRun, settings: Settings) -> Path:
     """Train a run to its last iteration (fresh, resumed from a checkpoint, or not at all if already done)."""
     run_dir = run_dir_of(planned, settings)
-    last = settings.schedule.resolved()["iterations"] - 1
+    last = planned.iterations - 1
     state, resume = training_state(run_dir, last)
     if state == "done":
         return run_dir
@@ -790,7 +820,7 @@ def collect(
             _png_from_bytes(events[key], settings.images_dir / name, settings.image_width)
             images[key] = rel(name)
     segments = _segments(run_dir)
-    schedule = settings.schedule.resolved()
+    schedule = {**settings.schedule.resolved(), "iterations": planned.iterations}
     peak = events["peak_gpu_mb"]
     train_s = events["train_s"] if len(segments) <= 1 or not any(s["interrupted"] for s in segments) else None
     record: Dict[str, Any] = {
@@ -838,7 +868,7 @@ def teacher_fields(planned: PlannedRun, run_dir: Path, settings: Settings) -> Di
     row = teacher_row(planned.run.method)
     if row is None:
         return {}
-    quality = teacher_spec_path(planned.run, settings).with_suffix(".quality.jsonl")
+    quality = Path(planned.overrides[f"{RRO}.refiner_weights"]).with_suffix(".quality.jsonl")
     candidates = teacher_candidates(run_dir, quality)
     scored = [c for c in candidates if c["refined_psnr"] is not None]
     accepted = [c for c in candidates if c["accepted"]]
