@@ -67,12 +67,16 @@ class CDWConfig:
     """Novel pixels with rendered opacity below this have no surface to reproject (no valid projection)."""
     unprojected_confidence: float = 0.0
     """C_proj of pixels with no valid projection (N_u = 0): 0 = geometry that no training view confirms is not trusted."""
+    min_detail_ratio: float = 0.0
+    """Image-level filtering: a view whose I_refine has less fine detail than the render it refines (mean |Laplacian|
+    of the luminance, `detail_ratio`, below this ratio) is rejected. A refiner is there to restore detail; a view
+    blurrier than the render pulls the scene towards blur, which is what LPIPS measures. 0 = off (the paper)."""
     max_projection_views: int = 4
     """Reproject into at most this many training views, the closest in pose (0 = all training views)."""
 
     def __post_init__(self) -> None:
         self.check_weights()
-        for name in ("alpha", "beta", "gamma", "occlusion_tolerance"):
+        for name in ("alpha", "beta", "gamma", "occlusion_tolerance", "min_detail_ratio"):
             if getattr(self, name) < 0:
                 raise RROConfigError(f"rro.cdw.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("pixel_threshold", "min_mean_confidence", "min_kept_fraction", "unprojected_confidence"):
@@ -277,6 +281,8 @@ class CDWDecision:
     """Fraction of pixels with at least one valid reprojection (N_u > 0)."""
     term_means: Dict[str, float] = field(default_factory=dict)
     """Mean of each confidence term over the image, by term name."""
+    detail_ratio: float = float("nan")
+    """Fine detail of I_refine over that of I_low (`detail_ratio`; < 1: the refined view is blurrier)."""
 
     def to_dict(self) -> Dict[str, Any]:
         """Flat record for rro_log.jsonl: the fields, then mean_<term> per confidence term (mean_c_var, ...)."""
@@ -286,16 +292,39 @@ class CDWDecision:
         return record
 
 
+_LAPLACIAN = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]])
+
+
+def fine_detail(image: Tensor) -> Tensor:
+    """|Laplacian| of the luminance of an image [3, H, W] -> [H, W] (zero at the border): how much fine detail it has."""
+    luma = (0.299 * image[0] + 0.587 * image[1] + 0.114 * image[2])[None, None]
+    lap = F.conv2d(luma, _LAPLACIAN.to(image.device, image.dtype)[None, None], padding=1)[0, 0].abs()
+    lap[0, :], lap[-1, :], lap[:, 0], lap[:, -1] = 0.0, 0.0, 0.0, 0.0
+    return lap
+
+
+def detail_ratio(refined: Tensor, low: Tensor, valid: Optional[Tensor] = None) -> float:
+    """Fine detail of I_refine over that of I_low (mean |Laplacian| over `valid` pixels): < 1 = blurrier."""
+    a, b = fine_detail(refined), fine_detail(low)
+    if valid is not None and bool(valid.any()):
+        a, b = a[valid], b[valid]
+    return float(a.mean() / b.mean().clamp_min(1e-8))
+
+
 def filter_view(
-    m: Tensor, config: CDWConfig, terms: Optional[Dict[str, Tensor]] = None, num_valid: Optional[Tensor] = None
+    m: Tensor, config: CDWConfig, terms: Optional[Dict[str, Tensor]] = None, num_valid: Optional[Tensor] = None,
+    detail: float = float("nan"),
 ) -> Tuple[Tensor, CDWDecision]:
-    """Pixel- and image-level filtering of M [H, W]: (confidence_mask with weight 0 below τ_pix, decision)."""
+    """Pixel- and image-level filtering of M [H, W]: (confidence_mask with weight 0 below τ_pix, decision);
+    `detail`: the view's detail_ratio (checked against min_detail_ratio when that is on)."""
     keep = m >= config.pixel_threshold
     mask = torch.where(keep, m, torch.zeros_like(m))
     mean_m = float(m.mean())
     kept = float(keep.float().mean())
     projected = float((num_valid > 0).float().mean()) if num_valid is not None else 1.0
     reasons = []
+    if config.min_detail_ratio > 0 and not detail >= config.min_detail_ratio:
+        reasons.append(f"detail ratio {detail:.2f} < {config.min_detail_ratio}")
     if not mean_m >= config.min_mean_confidence:  # written so that NaN rejects
         reasons.append(f"mean M {mean_m:.3f} < {config.min_mean_confidence}")
     if not kept >= config.min_kept_fraction:
@@ -307,6 +336,7 @@ def filter_view(
         kept_fraction=kept,
         projected_fraction=projected,
         term_means={name: float(term.mean()) for name, term in (terms or {}).items()},
+        detail_ratio=detail,
     )
     return mask, decision
 
@@ -350,7 +380,8 @@ class ConfidenceWeighting:
         if not cfg.enabled:
             ones = torch.ones(h, w, dtype=refined.dtype, device=refined.device)
             decision = CDWDecision(True, "accepted (CDW off: M = 1)", 1.0, 1.0, float("nan"),
-                                   term_means={name: 1.0 for name in cfg.weights})
+                                   term_means={name: 1.0 for name in cfg.weights},
+                                   detail_ratio=detail_ratio(refined, low))
             return CDWResult(ones, ones, {}, torch.zeros(h, w, dtype=torch.long, device=refined.device), decision)
         inputs = ConfidenceInputs(
             samples, refined, low, depth, K, camera_to_world, ref_images, ref_Ks, ref_camera_to_worlds, ref_depths,
@@ -359,5 +390,5 @@ class ConfidenceWeighting:
         _, num_valid = inputs.reprojection()  # N_u: the projected fraction of every decision
         terms = {name: CONFIDENCE_TERMS[name](inputs) for name in cfg.weights}
         m = combine(terms, cfg.weights)
-        mask, decision = filter_view(m, cfg, terms, num_valid)
+        mask, decision = filter_view(m, cfg, terms, num_valid, detail_ratio(refined, low, inputs.valid))
         return CDWResult(mask, m, terms, num_valid, decision)
