@@ -25,12 +25,14 @@ ns-viewer and ``ns-train --load-config`` read it back like any TrainerConfig (th
 
 from __future__ import annotations
 
+import copy
 import os
 import random
 import signal
 import threading
+import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, Literal, Type
+from typing import Any, Dict, Literal, Optional, Type
 
 import numpy as np
 import torch
@@ -41,6 +43,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
 from dualdiff3d_ns.errors import DualDiff3DError, first_line, one_line_errors
+from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.rro.datamanager import RRODatamanager
 
 CONFIG_FILE = "config.yml"
@@ -122,6 +125,9 @@ class DualDiff3DTrainer(Trainer):
             super().setup(test_mode=test_mode)
         self.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                                   self._stop_if_signalled))
+        # Before the RRO callback of the same step: the state the plain twin starts from (rro.final_guard_plain_twin).
+        self._twin_fork: Optional[Dict[str, Any]] = None
+        self.callbacks.insert(1, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self._fork_plain_twin))
         if comms.is_main_process() and isinstance(self.config, DualDiff3DTrainerConfig):
             self.config.save_config(keep_existing=False)
 
@@ -149,6 +155,8 @@ class DualDiff3DTrainer(Trainer):
         of its callbacks ran) and end the run before anything of `step` happens; after a skipped refinement round,
         checkpoint that round's iteration and go on."""
         loop = getattr(self.pipeline.datamanager, "rro_loop", None)
+        if getattr(loop, "suspended", False):
+            return  # the plain twin checks the signal itself and never writes a checkpoint
         if getattr(loop, "checkpoint_request", None) and step - 1 >= self._start_step:
             self.save_checkpoint(step - 1)
             CONSOLE.print(f"[bold yellow][RRO] {loop.checkpoint_request}: saved "
@@ -219,4 +227,81 @@ class DualDiff3DTrainer(Trainer):
         datamanager = self.pipeline.datamanager
         if isinstance(datamanager, RRODatamanager):
             datamanager.finish_training(self.step, self.pipeline.model, self.optimizers)
+            self._plain_twin_guard(datamanager)
         super()._after_train()
+
+    # ------------------------------------------------------------------ the plain twin (rro.final_guard_plain_twin)
+    def _state(self) -> Dict[str, Any]:
+        """Everything a checkpoint holds (pipeline, optimizers, schedulers, grad scaler, random state, image queues),
+        copied in memory."""
+        pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
+        return copy.deepcopy({
+            "pipeline": pipeline.state_dict(),
+            "optimizers": {k: v.state_dict() for k, v in self.optimizers.optimizers.items()},
+            "schedulers": {k: v.state_dict() for k, v in self.optimizers.schedulers.items()},
+            "scalers": self.grad_scaler.state_dict(),
+            RESUME_KEY: resume_state(pipeline.datamanager),
+        })
+
+    def _load_state(self, state: Dict[str, Any], step: int) -> None:
+        """The inverse of _state (as _load_checkpoint loads a checkpoint, then the optimizers re-pointed)."""
+        self.pipeline.load_pipeline(state["pipeline"], step)
+        self.optimizers.load_optimizers(state["optimizers"])
+        self.optimizers.load_schedulers(state["schedulers"])
+        self.grad_scaler.load_state_dict(state["scalers"])
+        rebind_optimizers(self.pipeline.model.gauss_params, self.optimizers)
+        restore_resume_state(self.pipeline.datamanager, state[RESUME_KEY])
+
+    def _fork_plain_twin(self, step: int) -> None:
+        """Second BEFORE_TRAIN_ITERATION callback: at the RRO phase's first step, remember the state (in memory)."""
+        loop = getattr(self.pipeline.datamanager, "rro_loop", None)
+        if (loop is None or loop.suspended or not loop.config.final_guard_plain_twin or loop.schedule is None
+                or not loop.schedule.num_rounds or step != loop.schedule.refine_start):
+            return
+        self._twin_fork = {"step": step, "state": self._state()}
+
+    def _plain_twin_guard(self, datamanager: RRODatamanager) -> None:
+        """Train the plain continuation from the RRO phase's start, validate it against the RRO result (the final
+        guard's score), keep the better scene; the loop's record, pool and decisions stay those of the RRO phase."""
+        loop = datamanager.rro_loop
+        if loop is None or not loop.config.final_guard_plain_twin or loop.accepted_views() == 0:
+            return  # nothing reached training: this run is already its plain twin
+        if self._twin_fork is None:
+            CONSOLE.log("[yellow][RRO] plain twin skipped: this run was resumed after the RRO phase began (the fork "
+                        "is kept in memory only)")
+            return
+        model, last, start = self.pipeline.model, self.step, self._twin_fork["step"]
+        rro_score = loop.validation_psnr(model)
+        rro_state, rro_extra = self._state(), copy.deepcopy(datamanager.get_extra_state())
+        CONSOLE.print(f"[bold][RRO] plain twin: training steps {start}..{last} on the real views only, from the RRO "
+                      "phase's start, to compare with the RRO result")
+        t0 = time.perf_counter()
+        self._load_state(self._twin_fork["state"], start)
+        loop.suspended = True
+        try:
+            self.pipeline.train()
+            for step in range(start, last + 1):
+                if getattr(self, "_stop_signal", None) is not None:
+                    break  # stopped: the RRO result is kept and saved as the last checkpoint
+                for callback in self.callbacks:
+                    callback.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
+                self.train_iteration(step)
+                for callback in self.callbacks:
+                    callback.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+        finally:
+            loop.suspended = False
+        interrupted = getattr(self, "_stop_signal", None) is not None
+        twin_score = loop.validation_psnr(model)
+        keep_twin = twin_score > rro_score and not interrupted
+        if keep_twin:
+            datamanager.set_extra_state(rro_extra)  # the RRO phase's record and pool, the twin's scene
+        else:
+            self._load_state(rro_state, last)
+        self._twin_fork = None
+        twin = {"twin_score": None if interrupted else twin_score, "rro_score": rro_score,
+                "kept": "plain twin" if keep_twin else "rro", "seconds": round(time.perf_counter() - t0, 2),
+                "interrupted": interrupted}
+        loop.record_plain_twin(twin)
+        style = "bold yellow" if keep_twin else "bold green"
+        CONSOLE.print(f"[{style}][RRO] plain twin validates at {twin_score:.2f}, the RRO result at {rro_score:.2f} "
+                      f"-> kept {'the plain twin' if keep_twin else 'the RRO result'}")

@@ -83,7 +83,12 @@ def test_training_runs_refinement_rounds_and_logs_every_decision(trained):
     # The final guard ran once, after the last iteration, and kept the better of the last and the best validated
     # scene; the final checkpoint holds what it kept (validated again here from the logged numbers).
     guards = [e for e in events if e["event"] == "final_guard"]
-    assert len(guards) == 1 and summary["final_guard"] == {k: v for k, v in guards[0].items() if k != "event"}
+    twins = [e for e in events if e["event"] == "plain_twin"]
+    assert len(guards) == 1 and {k: v for k, v in summary["final_guard"].items() if k != "plain_twin"} == {
+        k: v for k, v in guards[0].items() if k != "event"}
+    # Views were accepted, so the plain continuation was trained too and the better-validating scene kept.
+    assert len(twins) == 1 and summary["final_guard"]["plain_twin"] == {k: v for k, v in twins[0].items() if k != "event"}
+    assert twins[0]["kept"] == ("plain twin" if twins[0]["twin_score"] > twins[0]["rro_score"] else "rro")
     guard = guards[0]
     assert guard["kept"] == ("best" if guard["final_score"] < guard["best_score"] else "final")
     assert guard["best_score"] >= max(e["score"] for e in events if e["event"] == "validation" and e["step"] == 40)

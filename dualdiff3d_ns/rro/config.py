@@ -147,6 +147,13 @@ class RROConfig:
     """After the last iteration, compare the validation PSNR of the final scene with the best validated scene of the
     run (the plain phase's end or any later validation) and keep the better one, exactly (not in the paper). It
     promises: final validation PSNR >= the plain phase's validation PSNR, on the validation views only."""
+    final_guard_plain_twin: bool = True
+    """After the final guard, when any pseudo-view was accepted: train the plain continuation of the RRO phase's
+    start as well (real views only, the same random stream and image order: exactly the dualdiff3d-plain run of this
+    seed), validate both, keep the better. Without it the guard compares with scenes of this run only, and the
+    plain phase's end is a weak stand-in for plain 3DGS trained to the end (measured on fern at the CPU scale:
+    validation LPIPS 0.476 at the plain phase's end, 0.338 for plain 3DGS at the last iteration). Costs the RRO
+    phase's iterations once more. Not in the paper."""
     checkpoint_rollback_state: bool = True
     """Write the current rollback_state into checkpoints, so a run resumed mid-round can still roll back."""
     seed: int = 0

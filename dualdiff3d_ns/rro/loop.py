@@ -118,6 +118,9 @@ class RROLoop:
         self.best = RollbackCache(storage_device=self.cache.storage_device)
         self._refiner_factory = refiner_factory
         self._refiner: Optional[Refiner] = None  # built by the factory at the first round (GPU memory until then)
+        self.suspended = False
+        """True while the trainer trains the plain twin (rro.final_guard_plain_twin): no validation, no round, no
+        pseudo-view; the loop's state stays as the RRO phase left it."""
         self.checkpoint_request: Optional[str] = None
         """Why the trainer should write a checkpoint before the next iteration (a round skipped for OOM / NaN: the
         device is near its limit; what is trained so far is saved before anything else can fail). The trainer
@@ -180,6 +183,8 @@ class RROLoop:
         """Run whatever the schedule asks at `step`: validation (and rollback), then a refinement round."""
         if self.schedule is None:
             raise RuntimeError("RROLoop.set_schedule must run before training")
+        if self.suspended:
+            return
         self._device = model.device
         if self._bound_step is None:
             # A resumed model got new Parameters from load_state_dict after the optimizers were built.
@@ -200,7 +205,7 @@ class RROLoop:
         densification, opacity resets). A pure function of (seed, step, pool size): a resumed run serves exactly
         what the original would have. Pseudo-views are visited in a seeded permutation per pass over the pool.
         """
-        if not self.pseudo_active or len(self.pool) == 0:
+        if self.suspended or not self.pseudo_active or len(self.pool) == 0:
             return None
         p, d = self._pseudo_share.numerator, self._pseudo_share.denominator
         if p == 0:
@@ -298,6 +303,16 @@ class RROLoop:
         self.best_psnr = value
 
     @torch.no_grad()
+    def accepted_views(self) -> int:
+        """Pseudo-views accepted over the run (0: nothing ever reached training, the run is the plain run)."""
+        return sum(h["accepted"] for h in self.history)
+
+    def record_plain_twin(self, twin: Dict[str, Any]) -> None:
+        """What the trainer's plain-twin comparison saw and kept (part of the final guard's record)."""
+        if self.guard is not None:
+            self.guard["plain_twin"] = twin
+        self._log({"event": "plain_twin", **twin})
+
     def finish(self, step: int, model, optimizers) -> Optional[Dict[str, Any]]:
         """The final guard (config.final_guard), after the last iteration and before the final checkpoint: validate
         the final scene; if the best validated scene scored higher, restore it exactly. Returns what it did (also in
@@ -309,7 +324,7 @@ class RROLoop:
         best = self.best.rollback_state
         # A run whose every candidate was refused never trained on a pseudo-view: it IS the plain run of its seed, so
         # it is kept as it is, whatever an earlier validation of that same training scored.
-        accepted = sum(h["accepted"] for h in self.history)
+        accepted = self.accepted_views()
         keep_best = value < self.best_psnr and accepted > 0
         if keep_best:
             self.cache.rollback_state = None  # the round cache may be the same dict; nothing may restore it later

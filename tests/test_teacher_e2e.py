@@ -1,0 +1,81 @@
+"""End to end on CPU (issue 21): the RRO loop fed by a tiny teacher on the sample scene, through the real harness,
+ns-train and ns-eval. A teacher-fed run ends above the plain run of the same schedule and seed; a strongly corrupted
+teacher is refused (every view rejected) and the run is then the plain run exactly; the records carry what the loop
+was handed and how CDW judged it, and the report tables them beside their base."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dualdiff3d_ns.jobs.benchmarks import schema
+from dualdiff3d_ns.jobs.benchmarks.report import load_inputs, write_report
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ITERS = 160  # 80 plain, then 4 rounds every 20 (validation every 5); the teacher trains 3 x 160
+TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
+        "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
+        "--set", "pipeline.model.warmup_length=10", "--set", "pipeline.model.refine_every=10",
+        "--set", "pipeline.model.sh_degree_interval=40", "--set", "pipeline.datamanager.rro.psf.num_candidates=4"]
+ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
+
+
+def run(cmd, timeout=1500):
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    assert proc.returncode == 0, f"{' '.join(map(str, cmd))} failed ({proc.returncode}):\n{proc.stdout[-5000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory, lpips_weights_dir):
+    root = tmp_path_factory.mktemp("teacher")
+    run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
+         "--num-views", "16"], timeout=300)
+    out = root / "out" / "results.jsonl"
+    run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
+         "--views", "3", "--methods", *ROWS, "--iters", str(ITERS), "--refine-every", "20", "--validate-every", "5",
+         *TINY, "--runs-dir", str(root / "runs"), "--out", str(out), "--jobs", "2"])
+    records = {r["method"]: r for r in schema.read_records(out)}
+    return {"root": root, "out": out, "records": records}
+
+
+def test_the_teacher_trains_once_on_every_non_test_view_in_the_students_frame(table):
+    teacher, plain = table["records"]["teacher"], table["records"]["dualdiff3d-plain"]
+    assert teacher["status"] == "ok" and teacher["iterations"] == 3 * ITERS
+    assert sorted(teacher["split"]["train"]) == [i for i in range(16) if i % 8 != 0]  # 14 views, no test view
+    assert teacher["split"]["test"] == plain["split"]["test"]
+    assert teacher["overrides"]["pipeline.datamanager.dataparser.split.world_views"] == plain["split"]["train"]
+
+
+def test_a_teacher_fed_run_ends_above_its_plain_twin(table):
+    plain, fed = table["records"]["dualdiff3d-plain"], table["records"]["dualdiff3d-teacher"]
+    assert fed["accepted_views"] > 0
+    assert fed["metrics"]["psnr"] > plain["metrics"]["psnr"], (fed["metrics"], plain["metrics"])
+    info = fed["teacher"]
+    assert info["corruption"] == "none" and len(info["candidates"]) == fed["accepted_views"] + fed["rejected_views"]
+    assert all(c["refined_psnr"] is not None for c in info["candidates"])  # the teacher scored every candidate
+
+
+def test_a_strongly_corrupted_teacher_is_refused_and_the_run_is_the_plain_run(table):
+    plain, bad = table["records"]["dualdiff3d-plain"], table["records"]["dualdiff3d-teacher-noise-1"]
+    assert bad["accepted_views"] == 0 and bad["rejected_views"] > 0
+    assert bad["final_guard"]["kept"] == "final"
+    # Nothing was trained on a pseudo-view and the refiner moved no random stream: the same scene, to the bit.
+    for key in ("psnr", "ssim", "lpips"):
+        assert bad["metrics"][key] == plain["metrics"][key]
+    assert bad["teacher"]["pseudo_psnr"] < bad["teacher"]["low_psnr"] + 10  # a real, finite score of a bad view
+
+
+def test_the_report_tables_the_rows_beside_their_base_with_the_transfer_plot(table):
+    report = write_report(load_inputs([table["out"]]), table["root"] / "docs" / "results.md")
+    text = report.read_text()
+    assert "The loop on pseudo-views of known quality" in text and "teacher + noise 1" in text
+    assert (report.parent / "results" / "teacher_transfer-cpu.png").is_file()
+    assert "ROC-AUC" in text
