@@ -450,23 +450,20 @@ def teacher_split(run: Run) -> Dict[str, Any]:
 
 
 TEACHER_ITERATIONS_FACTOR = 3
-"""A teacher run trains this many times the schedule's iterations (densifying twice as long): its renders must be a
-clearly better source than the student's own. At the CPU scale's 600 iterations a 17-view fern teacher reached
+"""A teacher run trains this many times the schedule's iterations: its renders must be a clearly better source than
+the student's own. At the CPU scale's 600 iterations a 17-view fern teacher reached
 18.3 dB but LPIPS 0.53, blurrier than the 3-view student (0.35)."""
 
 
-def teacher_schedule(config: Any, schedule: Schedule, overrides: Mapping[str, Any]) -> Dict[str, Any]:
-    """The teacher run's schedule fields: TEACHER_ITERATIONS_FACTOR times the student's iterations, the position
-    learning rate decaying over all of them, densification stopped twice as late as the student's (`overrides`:
-    the run's fields so far)."""
+def teacher_schedule(config: Any, schedule: Schedule) -> Dict[str, Any]:
+    """The teacher run's schedule fields: TEACHER_ITERATIONS_FACTOR times the student's iterations with the position
+    learning rate decaying over all of them; densification stops where the student's does (densifying a 17-view
+    fern teacher to step 600 of the CPU scale grew it past 1.5 s a step)."""
     n = TEACHER_ITERATIONS_FACTOR * schedule.resolved()["iterations"]
     out: Dict[str, Any] = {"max_num_iterations": n}
     for group in ("means", "camera_opt"):
         if get_field(config, f"optimizers.{group}.scheduler", None) is not None:
             out[f"optimizers.{group}.scheduler.max_steps"] = n
-    split = overrides.get("pipeline.model.stop_split_at", get_field(config, "pipeline.model.stop_split_at", None))
-    if split is not None:
-        out["pipeline.model.stop_split_at"] = min(2 * int(split), n)
     return out
 
 
@@ -501,7 +498,7 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
         if has_field(config, dotted):
             overrides[dotted] = value
     if run.method == TEACHER:  # after --set: the teacher's own length and densification window win
-        overrides.update(teacher_schedule(config, settings.schedule, overrides))
+        overrides.update(teacher_schedule(config, settings.schedule))
     for dotted in overrides:
         if not has_field(config, dotted):
             hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
