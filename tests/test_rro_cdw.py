@@ -229,3 +229,21 @@ def test_a_registered_term_with_a_weight_enters_m_and_the_decision(monkeypatch):
     # Weight 0 keeps a term computed and logged but out of M.
     zero = ConfidenceWeighting(CDWConfig(weights={**CDWConfig().weights, "c_bright": 0.0}))(*args)
     assert "mean_c_bright" in zero.decision.to_dict() and torch.equal(zero.m, paper.m)
+
+
+def test_detail_and_reprojection_filters_refuse_blurrier_or_less_supported_views():
+    from dualdiff3d_ns.rro.cdw import CDWConfig, detail_ratio, filter_view
+
+    g = torch.Generator().manual_seed(0)
+    sharp = torch.rand(3, 32, 32, generator=g)
+    blurred = torch.nn.functional.avg_pool2d(sharp[None], 3, stride=1, padding=1, count_include_pad=False)[0]
+    assert detail_ratio(blurred, sharp) < 0.5 < 1.0 < detail_ratio(sharp, blurred)
+    m = torch.ones(32, 32)
+    off = CDWConfig()  # both filters off by default (the paper): the ratios are only logged
+    assert filter_view(m, off, detail=0.1, reprojection=5.0)[1].accepted
+    strict = CDWConfig(min_detail_ratio=0.9, max_reprojection_ratio=1.0)
+    decision = filter_view(m, strict, detail=0.5, reprojection=1.5)[1]
+    assert not decision.accepted and "detail ratio" in decision.reason and "reprojection ratio" in decision.reason
+    assert decision.to_dict()["reprojection_ratio"] == 1.5
+    assert filter_view(m, strict, detail=1.2, reprojection=0.8)[1].accepted
+    assert not filter_view(m, strict, detail=float("nan"), reprojection=0.8)[1].accepted  # NaN refuses

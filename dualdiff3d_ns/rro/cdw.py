@@ -21,6 +21,7 @@ image coordinates (j + 0.5, i + 0.5), as in nerfstudio's ray generation and gspl
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
 
@@ -71,12 +72,17 @@ class CDWConfig:
     """Image-level filtering: a view whose I_refine has less fine detail than the render it refines (mean |Laplacian|
     of the luminance, `detail_ratio`, below this ratio) is rejected. A refiner is there to restore detail; a view
     blurrier than the render pulls the scene towards blur, which is what LPIPS measures. 0 = off (the paper)."""
+    max_reprojection_ratio: float = float("inf")
+    """Image-level filtering: a view whose I_refine agrees less with the training views it reprojects into than the
+    render it refines did (`reprojection_ratio` = mean e_proj of I_refine over that of I_low, on pixels with a valid
+    projection, above this) is rejected: the real views do not support the change. inf = off (the paper); the
+    ratio is logged for every view either way."""
     max_projection_views: int = 4
     """Reproject into at most this many training views, the closest in pose (0 = all training views)."""
 
     def __post_init__(self) -> None:
         self.check_weights()
-        for name in ("alpha", "beta", "gamma", "occlusion_tolerance", "min_detail_ratio"):
+        for name in ("alpha", "beta", "gamma", "occlusion_tolerance", "min_detail_ratio", "max_reprojection_ratio"):
             if getattr(self, name) < 0:
                 raise RROConfigError(f"rro.cdw.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("pixel_threshold", "min_mean_confidence", "min_kept_fraction", "unprojected_confidence"):
@@ -283,6 +289,9 @@ class CDWDecision:
     """Mean of each confidence term over the image, by term name."""
     detail_ratio: float = float("nan")
     """Fine detail of I_refine over that of I_low (`detail_ratio`; < 1: the refined view is blurrier)."""
+    reprojection_ratio: float = float("nan")
+    """Mean reprojection error of I_refine over that of I_low (> 1: the refiner moved the view away from the
+    training views)."""
 
     def to_dict(self) -> Dict[str, Any]:
         """Flat record for rro_log.jsonl: the fields, then mean_<term> per confidence term (mean_c_var, ...)."""
@@ -313,7 +322,7 @@ def detail_ratio(refined: Tensor, low: Tensor, valid: Optional[Tensor] = None) -
 
 def filter_view(
     m: Tensor, config: CDWConfig, terms: Optional[Dict[str, Tensor]] = None, num_valid: Optional[Tensor] = None,
-    detail: float = float("nan"),
+    detail: float = float("nan"), reprojection: float = float("nan"),
 ) -> Tuple[Tensor, CDWDecision]:
     """Pixel- and image-level filtering of M [H, W]: (confidence_mask with weight 0 below τ_pix, decision);
     `detail`: the view's detail_ratio (checked against min_detail_ratio when that is on)."""
@@ -325,6 +334,8 @@ def filter_view(
     reasons = []
     if config.min_detail_ratio > 0 and not detail >= config.min_detail_ratio:
         reasons.append(f"detail ratio {detail:.2f} < {config.min_detail_ratio}")
+    if math.isfinite(config.max_reprojection_ratio) and not reprojection <= config.max_reprojection_ratio:
+        reasons.append(f"reprojection ratio {reprojection:.2f} > {config.max_reprojection_ratio}")
     if not mean_m >= config.min_mean_confidence:  # written so that NaN rejects
         reasons.append(f"mean M {mean_m:.3f} < {config.min_mean_confidence}")
     if not kept >= config.min_kept_fraction:
@@ -337,6 +348,7 @@ def filter_view(
         projected_fraction=projected,
         term_means={name: float(term.mean()) for name, term in (terms or {}).items()},
         detail_ratio=detail,
+        reprojection_ratio=reprojection,
     )
     return mask, decision
 
@@ -387,8 +399,14 @@ class ConfidenceWeighting:
             samples, refined, low, depth, K, camera_to_world, ref_images, ref_Ks, ref_camera_to_worlds, ref_depths,
             valid=accumulation >= cfg.min_accumulation if accumulation is not None else None, config=cfg,
         )
-        _, num_valid = inputs.reprojection()  # N_u: the projected fraction of every decision
+        e_refined, num_valid = inputs.reprojection()  # N_u: the projected fraction of every decision
         terms = {name: CONFIDENCE_TERMS[name](inputs) for name in cfg.weights}
         m = combine(terms, cfg.weights)
-        mask, decision = filter_view(m, cfg, terms, num_valid, detail_ratio(refined, low, inputs.valid))
+        e_low, _ = reprojection_error(low, depth, K, camera_to_world, ref_images, ref_Ks, ref_camera_to_worlds,
+                                      ref_depths=ref_depths, occlusion_tolerance=cfg.occlusion_tolerance,
+                                      valid=inputs.valid)
+        projected = num_valid > 0
+        ratio = (float(e_refined[projected].mean() / e_low[projected].mean().clamp_min(1e-8))
+                 if bool(projected.any()) else float("nan"))
+        mask, decision = filter_view(m, cfg, terms, num_valid, detail_ratio(refined, low, inputs.valid), ratio)
         return CDWResult(mask, m, terms, num_valid, decision)

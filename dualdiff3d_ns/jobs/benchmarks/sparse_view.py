@@ -549,7 +549,7 @@ def teacher_candidates(run_dir: Path, quality_log: Path) -> List[Dict[str, Any]]
         score = scores.get(tuple(e.get("position", ())), {})
         out.append({"round": e["round"], "view": e["view"], "accepted": bool(e["accepted"]),
                     "mean_confidence": e["mean_confidence"], "kept_fraction": e["kept_fraction"],
-                    "detail_ratio": e.get("detail_ratio"),
+                    "detail_ratio": e.get("detail_ratio"), "reprojection_ratio": e.get("reprojection_ratio"),
                     "refined_psnr": score.get("refined_psnr"), "low_psnr": score.get("low_psnr")})
     return out
 
