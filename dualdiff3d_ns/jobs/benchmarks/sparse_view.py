@@ -455,15 +455,27 @@ the student's own. At the CPU scale's 600 iterations a 17-view fern teacher reac
 18.3 dB but LPIPS 0.53, blurrier than the 3-view student (0.35)."""
 
 
-def teacher_schedule(config: Any, schedule: Schedule) -> Dict[str, Any]:
+TEACHER_GRAD_FACTOR = 2.5
+"""A teacher densifies twice as long as the student with a gradient threshold this many times higher: more Gaussians
+for its many views without runaway growth (densifying a 17-view fern teacher to step 600 of the CPU scale at the
+default threshold grew it past 1.5 s a step; with the student's window it stayed blurrier than the 3-view student,
+LPIPS 0.409 vs 0.348 on fern's test views)."""
+
+
+def teacher_schedule(config: Any, schedule: Schedule, overrides: Mapping[str, Any]) -> Dict[str, Any]:
     """The teacher run's schedule fields: TEACHER_ITERATIONS_FACTOR times the student's iterations with the position
-    learning rate decaying over all of them; densification stops where the student's does (densifying a 17-view
-    fern teacher to step 600 of the CPU scale grew it past 1.5 s a step)."""
+    learning rate decaying over all of them, densification twice as long at TEACHER_GRAD_FACTOR times the gradient
+    threshold (`overrides`: the run's fields so far)."""
     n = TEACHER_ITERATIONS_FACTOR * schedule.resolved()["iterations"]
     out: Dict[str, Any] = {"max_num_iterations": n}
     for group in ("means", "camera_opt"):
         if get_field(config, f"optimizers.{group}.scheduler", None) is not None:
             out[f"optimizers.{group}.scheduler.max_steps"] = n
+    split = overrides.get("pipeline.model.stop_split_at", get_field(config, "pipeline.model.stop_split_at", None))
+    if split is not None:
+        out["pipeline.model.stop_split_at"] = min(2 * int(split), n)
+        out["pipeline.model.densify_grad_thresh"] = TEACHER_GRAD_FACTOR * float(
+            overrides.get("pipeline.model.densify_grad_thresh", get_field(config, "pipeline.model.densify_grad_thresh")))
     return out
 
 
@@ -498,7 +510,7 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
         if has_field(config, dotted):
             overrides[dotted] = value
     if run.method == TEACHER:  # after --set: the teacher's own length and densification window win
-        overrides.update(teacher_schedule(config, settings.schedule))
+        overrides.update(teacher_schedule(config, settings.schedule, overrides))
     for dotted in overrides:
         if not has_field(config, dotted):
             hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
