@@ -49,6 +49,9 @@ from dualdiff3d_ns.rro.datamanager import RRODatamanager
 CONFIG_FILE = "config.yml"
 RESUME_KEY = "resume"
 """Our addition to a checkpoint: the state an exact resume needs beyond nerfstudio's (see resume_state)."""
+TWIN_KEY = "plain_twin_fork"
+"""Our addition to a checkpoint of the RRO phase: the in-memory state the plain twin starts from (a second copy of the
+scene as the plain phase left it, with its optimizer state: the checkpoint about doubles)."""
 
 
 class TrainingInterrupted(DualDiff3DError):
@@ -121,12 +124,13 @@ class DualDiff3DTrainer(Trainer):
     config: DualDiff3DTrainerConfig
 
     def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
+        # The state the plain twin starts from (rro.final_guard_plain_twin); a resumed run reads it from its checkpoint.
+        self._twin_fork: Optional[Dict[str, Any]] = None
         with one_line_errors():
             super().setup(test_mode=test_mode)
         self.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                                   self._stop_if_signalled))
         # Before the RRO callback of the same step: the state the plain twin starts from (rro.final_guard_plain_twin).
-        self._twin_fork: Optional[Dict[str, Any]] = None
         self.callbacks.insert(1, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self._fork_plain_twin))
         if comms.is_main_process() and isinstance(self.config, DualDiff3DTrainerConfig):
             self.config.save_config(keep_existing=False)
@@ -196,6 +200,7 @@ class DualDiff3DTrainer(Trainer):
                                   f"{first_line(err, 240)})") from err
         if RESUME_KEY in state:  # checkpoints of nerfstudio's own Trainer (or older ones of ours) lack it
             restore_resume_state(self.pipeline.datamanager, state[RESUME_KEY])
+        self._twin_fork = state.get(TWIN_KEY)  # a run resumed in its RRO phase still trains its plain twin
         self._start_step = state["step"] + 1
         CONSOLE.print(f"Done loading Nerfstudio checkpoint from {path}")
 
@@ -213,6 +218,8 @@ class DualDiff3DTrainer(Trainer):
             "scalers": self.grad_scaler.state_dict(),
             RESUME_KEY: resume_state(pipeline.datamanager),
         }
+        if self._twin_fork is not None:
+            state[TWIN_KEY] = self._twin_fork
         partial = path.with_name(f".{path.name}.partial")
         torch.save(state, partial)
         os.replace(partial, path)
@@ -267,8 +274,8 @@ class DualDiff3DTrainer(Trainer):
         if loop is None or not loop.config.final_guard_plain_twin or loop.accepted_views() == 0:
             return  # nothing reached training: this run is already its plain twin
         if self._twin_fork is None:
-            CONSOLE.log("[yellow][RRO] plain twin skipped: this run was resumed after the RRO phase began (the fork "
-                        "is kept in memory only)")
+            CONSOLE.log("[yellow][RRO] plain twin skipped: no copy of the RRO phase's start (a checkpoint from before "
+                        "this version, or the phase began before a resume from such a checkpoint)")
             return
         model, last, start = self.pipeline.model, self.step, self._twin_fork["step"]
         rro_score = loop.validation_psnr(model)

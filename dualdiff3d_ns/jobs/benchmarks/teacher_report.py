@@ -63,7 +63,9 @@ def teacher_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
                 lines.append(f"| {row['scene']} | {row['seed']} | *the teacher itself ({len(t['split']['train'])} views)* | "
                              f"{tm['psnr']:.2f} | {tm['ssim']:.3f} | {tm['lpips']:.3f} | | | | | | | |")
         m, b, info = row["metrics"], base["metrics"], row.get("teacher", {})
-        guard = (row.get("final_guard") or {}).get("kept", "–")
+        guard_record = row.get("final_guard") or {}
+        twin = guard_record.get("plain_twin") or {}
+        guard = "plain twin" if twin.get("kept") == "plain twin" else guard_record.get("kept", "–")
         pseudo = info.get("pseudo_psnr")
         quality = "exact" if info.get("corruption") == "none" else _fmt(pseudo, 2)
         lines.append(
@@ -72,7 +74,8 @@ def teacher_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
             f"{row.get('accepted_views', '–')} / {row.get('rejected_views', '–')} | {_fmt(info.get('kept_fraction'), 2)} | "
             f"{row.get('rollbacks', '–')} | {guard} | {quality} ({_fmt(info.get('low_psnr'), 2)}) |")
     lines += ["", "Δ = the row minus plain 3DGS of the same scene, seed and schedule (test views). Kept pixels: mean "
-              "fraction of an accepted view's pixels with M ≥ τ_pix. Pseudo-view PSNR: I_refine (mean of the K "
+              "fraction of an accepted view's pixels with M ≥ τ_pix. Guard kept: final / best (a scene validated during "
+              "the run) / plain twin (the plain continuation validated better: the row is then plain 3DGS). Pseudo-view PSNR: I_refine (mean of the K "
               "samples) against the teacher's render of the same camera, averaged over every candidate; in brackets "
               "the student's own render I_low against it. \"exact\": the teacher's render itself."]
     return "\n".join(lines)
