@@ -5,20 +5,15 @@ was handed and how CDW judged it, and the report tables them beside their base."
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from dualdiff3d_ns.jobs.benchmarks import schema
 from dualdiff3d_ns.jobs.benchmarks.report import load_inputs, write_report
+from tests.conftest import BIN, REPO, run_cli
 
 pytestmark = pytest.mark.slow
-
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 ITERS = 160  # 80 plain, then 4 rounds every 20 (validation every 5); the teacher trains 3 x 160
 TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
         "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
@@ -27,21 +22,16 @@ TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=t
 ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
 
 
-def run(cmd, timeout=1500):
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
-    assert proc.returncode == 0, f"{' '.join(map(str, cmd))} failed ({proc.returncode}):\n{proc.stdout[-5000:]}\n{proc.stderr[-3000:]}"
-    return proc
-
-
 @pytest.fixture(scope="module")
 def table(tmp_path_factory, lpips_weights_dir):
     root = tmp_path_factory.mktemp("teacher")
-    run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
-         "--num-views", "16"], timeout=300)
+    run_cli([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
+             "--num-views", "16"], timeout=300, cwd=REPO)
     out = root / "out" / "results.jsonl"
-    run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
-         "--views", "3", "--methods", *ROWS, "--iters", str(ITERS), "--refine-every", "20", "--validate-every", "5",
-         *TINY, "--runs-dir", str(root / "runs"), "--out", str(out), "--jobs", "2"])
+    # Sized for a slow, busy 2-core machine: about 5 minutes there when it is shared with two other trainings.
+    run_cli([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
+             "--views", "3", "--methods", *ROWS, "--iters", str(ITERS), "--refine-every", "20", "--validate-every",
+             "5", *TINY, "--runs-dir", str(root / "runs"), "--out", str(out), "--jobs", "2"], timeout=2400, cwd=REPO)
     records = {r["method"]: r for r in schema.read_records(out)}
     return {"root": root, "out": out, "records": records}
 
