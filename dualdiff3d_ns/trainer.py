@@ -96,6 +96,17 @@ def restore_resume_state(datamanager: Any, state: Dict[str, Any]) -> None:
         datamanager.random_generator.setstate(_tuples(state["camera_generator"]))
 
 
+def _on_cpu(value: Any) -> Any:
+    """A copy of nested dicts / lists / tuples whose tensors are cloned into CPU memory."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().to("cpu", copy=True)
+    if isinstance(value, dict):
+        return {k: _on_cpu(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_on_cpu(v) for v in value)
+    return copy.deepcopy(value)
+
+
 def _tuples(value: Any) -> Any:
     """random.getstate()'s nested tuples, which a checkpoint round trip may turn into lists."""
     return tuple(_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
@@ -242,13 +253,13 @@ class DualDiff3DTrainer(Trainer):
         """Everything a checkpoint holds (pipeline, optimizers, schedulers, grad scaler, random state, image queues),
         copied in memory."""
         pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
-        return copy.deepcopy({
+        return _on_cpu({
             "pipeline": pipeline.state_dict(),
             "optimizers": {k: v.state_dict() for k, v in self.optimizers.optimizers.items()},
             "schedulers": {k: v.state_dict() for k, v in self.optimizers.schedulers.items()},
             "scalers": self.grad_scaler.state_dict(),
             RESUME_KEY: resume_state(pipeline.datamanager),
-        })
+        })  # in CPU memory: the refiner needs the GPU's
 
     def _load_state(self, state: Dict[str, Any], step: int) -> None:
         """The inverse of _state (as _load_checkpoint loads a checkpoint, then the optimizers re-pointed)."""
@@ -271,20 +282,24 @@ class DualDiff3DTrainer(Trainer):
         """Train the plain continuation from the RRO phase's start, validate it against the RRO result (the final
         guard's score), keep the better scene; the loop's record, pool and decisions stay those of the RRO phase."""
         loop = datamanager.rro_loop
-        if loop is None or not loop.config.final_guard_plain_twin or loop.accepted_views() == 0:
-            return  # nothing reached training: this run is already its plain twin
-        if self._twin_fork is None:
+        fork, self._twin_fork = self._twin_fork, None  # the final checkpoint carries no fork
+        if (loop is None or not loop.config.final_guard or not loop.config.final_guard_plain_twin
+                or loop.accepted_views() == 0):
+            return  # off, or nothing reached training: this run is already its plain twin
+        if fork is None:
             CONSOLE.log("[yellow][RRO] plain twin skipped: no copy of the RRO phase's start (a checkpoint from before "
                         "this version, or the phase began before a resume from such a checkpoint)")
             return
-        model, last, start = self.pipeline.model, self.step, self._twin_fork["step"]
+        model, last, start = self.pipeline.model, self.step, fork["step"]
         rro_score = loop.validation_psnr(model)
-        rro_state, rro_extra = self._state(), copy.deepcopy(datamanager.get_extra_state())
+        rro_state = self._state()
+        rro_extra = rro_state["pipeline"].get("datamanager._extra_state")
         CONSOLE.print(f"[bold][RRO] plain twin: training steps {start}..{last} on the real views only, from the RRO "
                       "phase's start, to compare with the RRO result")
         t0 = time.perf_counter()
-        self._load_state(self._twin_fork["state"], start)
+        self._load_state(fork["state"], start)
         loop.suspended = True
+        error = None
         try:
             self.pipeline.train()
             for step in range(start, last + 1):
@@ -295,20 +310,25 @@ class DualDiff3DTrainer(Trainer):
                 self.train_iteration(step)
                 for callback in self.callbacks:
                     callback.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+        except Exception as err:  # noqa: BLE001 - e.g. out of memory: the RRO result is kept and saved
+            error = f"{type(err).__name__}: {first_line(err, 200)}"
         finally:
             loop.suspended = False
-        interrupted = getattr(self, "_stop_signal", None) is not None
-        twin_score = loop.validation_psnr(model)
-        keep_twin = twin_score > rro_score and not interrupted
+        interrupted = getattr(self, "_stop_signal", None) is not None or error is not None
+        twin_score = float("nan") if interrupted else loop.validation_psnr(model)
+        keep_twin = not interrupted and twin_score > rro_score
         if keep_twin:
-            datamanager.set_extra_state(rro_extra)  # the RRO phase's record and pool, the twin's scene
+            if rro_extra is not None:
+                datamanager.set_extra_state(rro_extra)  # the RRO phase's record and pool, the twin's scene
         else:
             self._load_state(rro_state, last)
-        self._twin_fork = None
         twin = {"twin_score": None if interrupted else twin_score, "rro_score": rro_score,
                 "kept": "plain twin" if keep_twin else "rro", "seconds": round(time.perf_counter() - t0, 2),
-                "interrupted": interrupted}
+                "interrupted": interrupted, **({"error": error} if error else {})}
         loop.record_plain_twin(twin)
         style = "bold yellow" if keep_twin else "bold green"
-        CONSOLE.print(f"[{style}][RRO] plain twin validates at {twin_score:.2f}, the RRO result at {rro_score:.2f} "
-                      f"-> kept {'the plain twin' if keep_twin else 'the RRO result'}")
+        if interrupted:
+            CONSOLE.print(f"[bold yellow][RRO] plain twin stopped ({error or 'stop signal'}): kept the RRO result")
+        else:
+            CONSOLE.print(f"[{style}][RRO] plain twin validates at {twin_score:.2f}, the RRO result at {rro_score:.2f} "
+                          f"-> kept {'the plain twin' if keep_twin else 'the RRO result'}")

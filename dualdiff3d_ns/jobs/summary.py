@@ -51,7 +51,8 @@ def summary_lines(metrics: Dict[str, Any], rro: Optional[Dict[str, Any]]) -> str
         guard = rro.get("final_guard")
         kept = "" if not guard else (
             f"; final guard kept the {'last scene' if guard['kept'] == 'final' else 'scene of step ' + str(guard['best_step'])}"
-            f" ({guard['final_score']:.2f} vs best {guard['best_score']:.2f} (validation score) on {guard['views']} views)")
+            f" ({guard.get('final_score', guard.get('final_psnr')):.2f} vs best "
+            f"{guard.get('best_score', guard.get('best_psnr')):.2f} (validation score) on {guard['views']} views)")
         text += (f"\nRRO: {rro['rounds']} rounds, {rro['accepted_views']} pseudo-views accepted / "
                  f"{rro['rejected_views']} rejected, {rro['rollbacks']} rollbacks{kept}")
     return text

@@ -138,19 +138,21 @@ class RROConfig:
     0.01 LPIPS and 0.1 dB a benchmark allows as "no worse" the same size, i.e. neither metric may be traded for a
     larger loss in the other."""
     rollback_patience: int = ROLLBACK_PATIENCE
-    """Consecutive validations that fail to beat the round's best PSNR before rolling back (paper: 3)."""
+    """Consecutive validations that fail to beat the round's best score before rolling back (paper: 3, on PSNR)."""
     rollback_min_delta: float = 0.0
-    """A validation improves when its PSNR beats the round's best by more than this (dB)."""
+    """A validation improves when its score beats the round's best by more than this (dB)."""
     rollback_storage: Literal["cpu", "device"] = "cpu"
     """Where the rollback_state copies live: cpu keeps GPU memory free for the refiner; device is faster."""
     final_guard: bool = True
-    """After the last iteration, compare the validation PSNR of the final scene with the best validated scene of the
-    run (the plain phase's end or any later validation) and keep the better one, exactly (not in the paper). It
-    promises: final validation PSNR >= the plain phase's validation PSNR, on the validation views only."""
+    """After the last iteration, compare the validation score (PSNR − validation_lpips_db·LPIPS) of the final scene
+    with the best validated scene of the run (the plain phase's end or any later validation) and keep the better one,
+    exactly (not in the paper); a run that accepted no pseudo-view keeps its final scene (it is the plain run). It
+    promises: final validation score >= the plain phase's, on the validation views only."""
     final_guard_plain_twin: bool = True
     """After the final guard, when any pseudo-view was accepted: train the plain continuation of the RRO phase's
     start as well (real views only, the same random stream and image order: exactly the dualdiff3d-plain run of this
-    seed), validate both, keep the better. Without it the guard compares with scenes of this run only, and the
+    seed; with validation_views=leave-one-out, that run minus the withheld view), validate both, keep the better.
+    Needs final_guard. Without it the guard compares with scenes of this run only, and the
     plain phase's end is a weak stand-in for plain 3DGS trained to the end (measured on fern at the CPU scale:
     validation LPIPS 0.476 at the plain phase's end, 0.338 for plain 3DGS at the last iteration). Costs the RRO
     phase's iterations once more. Not in the paper."""

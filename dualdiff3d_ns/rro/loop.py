@@ -10,6 +10,7 @@ splatfacto's densification still needs the ``info`` of that iteration's render a
 from __future__ import annotations
 
 import json
+import math
 import time
 import warnings
 from contextlib import contextmanager
@@ -387,7 +388,7 @@ class RROLoop:
             f"[bold {colour}][RRO] round {round_idx + 1}/{self.schedule.num_rounds} @ step {step}: "
             f"{accepted}/{len(decisions)} views accepted ({kept} pixels kept, {zeroed} zeroed), {rejected} rejected, "
             f"pool {len(self.pool)}, "
-            f"baseline PSNR {self.baseline_psnr:.2f} dB ({self.validation_mode}), {seconds:.1f} s"
+            f"baseline score {self.baseline_psnr:.2f} ({self.validation_mode}), {seconds:.1f} s"
             + ("" if status == "ok" else f" — {status}")
         )
 
@@ -525,8 +526,9 @@ class RROLoop:
         if self.log_path is None:
             return
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        clean = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in event.items()}
         with open(self.log_path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(event) + "\n")
+            f.write(json.dumps(clean) + "\n")  # strict JSON: NaN / inf (no LPIPS, no projection) are written as null
 
     def summary(self) -> Dict[str, Any]:
         """Totals of the run (also written as rro_summary.json at the end of training)."""

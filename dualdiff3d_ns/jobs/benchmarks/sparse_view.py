@@ -968,7 +968,7 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
         try:
             if teacher_row(p.run.method) is not None:
                 teacher = teachers[p.run.run_id]
-                if not (run_dir_of(teacher, settings) / "config.yml").is_file():
+                if training_state(run_dir_of(teacher, settings), teacher.iterations - 1)[0] != "done":
                     raise RuntimeError(f"its teacher run {teacher.run.run_id} did not finish")
                 write_teacher_spec(p, teacher, settings)
             print(f"{head}: training", flush=True)
