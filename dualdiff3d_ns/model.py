@@ -31,11 +31,16 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.data.sparse_split import SPLIT_VIEWS_KEY
+from dualdiff3d_ns.data.triangulate import TriangulationConfig, triangulate_views
 from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.rasterize import rasterization
 from dualdiff3d_ns.viewer_camera import OpenOnTrainingCamera
+
+
+InitMethod = Literal["random", "triangulated", "dataparser"]
 
 
 class ModelConfigError(DualDiff3DError, ValueError):
@@ -67,11 +72,18 @@ class DualDiff3DModelConfig(SplatfactoModelConfig):
     _target: Type = field(default_factory=lambda: DualDiff3DModel)
     rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat on CUDA when its extension loads, else the pure-torch rasterizer; torch works on any device."""
-    random_init: bool = True
-    """True: random points inside the training frustums' bounding box (the paper's default); False: SfM points
-    from the dataparser (falls back to random when it provides none)."""
+    init: InitMethod = "random"
+    """Initial Gaussians. random: num_random points in the training frustums' bounding box (the paper's tables);
+    triangulated: points triangulated from the training views and their known poses (`triangulation`), topped up
+    with random points to num_random; dataparser: the SfM points a dataparser gives (COLMAP scenes: triangulated from
+    every image, test views included; random when there are none)."""
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    """init=triangulated: how the points are found (dualdiff3d_ns.data.triangulate)."""
+    random_init: Optional[bool] = None
+    """Deprecated (use init): True = init random, False = init dataparser. None: init decides."""
     num_random: int = 10000
-    """Number of random initial Gaussians (random_init)."""
+    """Number of initial Gaussians: all of them random (init random), or the random top-up of triangulated points
+    (init triangulated: num_random in all, the triangulated points first, a random subset of them when more)."""
     init_opacity: float = 0.1
     """Initial opacity of every Gaussian (activated value)."""
     drop_rate_max: float = 0.0
@@ -106,6 +118,8 @@ class DualDiff3DModel(SplatfactoModel):
     # ------------------------------------------------------------------ set-up
     def populate_modules(self) -> None:
         self.config.check()  # before anything is built: a bad value is one clear line, not an sklearn traceback
+        self.init_record: Optional[Dict] = None
+        """What init=triangulated read and found (None for the other inits)."""
         # LPIPS-alex (ns-eval's metric, the pseudo-views' η·LPIPS) needs its ImageNet backbone: fail here, at set-up,
         # not at the first eval image or accepted pseudo-view (MissingWeightsError says what to provide).
         ensure_backbone("alexnet")
@@ -164,22 +178,65 @@ class DualDiff3DModel(SplatfactoModel):
         )
         self.strategy_state = self.strategy.initialize_state(scene_scale=1.0)
 
+    def init_method(self) -> InitMethod:
+        """`init`, or what the deprecated `random_init` asks for (one log line says so)."""
+        if self.config.random_init is None:
+            return self.config.init
+        method: InitMethod = "random" if self.config.random_init else "dataparser"
+        CONSOLE.log(f"[yellow]pipeline.model.random_init is deprecated: use --pipeline.model.init {method}")
+        return method
+
     def _initial_points(self) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
         """(means [N,3], colours in [0,1] [N,3] or None)."""
-        has_sfm = self.seed_points is not None and self.seed_points[0].shape[0] > 0
-        if not self.config.random_init and has_sfm:
-            assert self.seed_points is not None
-            means = self.seed_points[0].float().cpu()
-            colors = self.seed_points[1].float().cpu() / 255.0 if self.seed_points[1].shape[0] > 0 else None
-            CONSOLE.log(f"Initialising {means.shape[0]} Gaussians from SfM points")
-            return means, colors
-        if not self.config.random_init:
-            CONSOLE.log("[yellow]random_init=False but the dataparser gave no SfM points: using random points")
+        method = self.init_method()
+        if method == "dataparser":
+            has_sfm = self.seed_points is not None and self.seed_points[0].shape[0] > 0
+            if has_sfm:
+                assert self.seed_points is not None
+                means = self.seed_points[0].float().cpu()
+                colors = self.seed_points[1].float().cpu() / 255.0 if self.seed_points[1].shape[0] > 0 else None
+                CONSOLE.log(f"Initialising {means.shape[0]} Gaussians from the dataparser's SfM points (for a COLMAP "
+                            "scene triangulated from every image, test views included)")
+                return means, colors
+            CONSOLE.log("[yellow]init=dataparser but the dataparser gave no SfM points: using random points")
+        if method == "triangulated":
+            return self._triangulated_points()
+        means = self._random_points(self.config.num_random)
+        return means, None
+
+    def _random_points(self, count: int) -> torch.Tensor:
         lo, hi = self.init_bounds()
         # The global RNG: nerfstudio seeds it from --machine.seed before the model is built.
-        means = lo + (hi - lo) * torch.rand(self.config.num_random, 3)
-        CONSOLE.log(f"Initialising {self.config.num_random} random Gaussians in the box {lo.tolist()} .. {hi.tolist()}")
-        return means, None
+        means = lo + (hi - lo) * torch.rand(count, 3)
+        CONSOLE.log(f"Initialising {count} random Gaussians in the box {lo.tolist()} .. {hi.tolist()}")
+        return means
+
+    def _triangulated_points(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """num_random points: the training views' triangulated ones (a seeded random subset when more), the rest
+        random in the frustums' box with random colours. Records what it read in the split record."""
+        metadata = self.kwargs.get("metadata") or {}
+        views = metadata.get(SPLIT_VIEWS_KEY)
+        if views is None:
+            raise ModelConfigError("pipeline.model.init=triangulated needs a dataparser of this plugin (llff-data, "
+                                   "blender-sparse, nerfstudio-sparse) that gives the training views; use "
+                                   "--pipeline.model.init random")
+        found = triangulate_views(views, self.config.triangulation)
+        total = self.config.num_random
+        xyz = torch.from_numpy(found.xyz).float()
+        rgb = torch.from_numpy(found.rgb).float() / 255.0
+        if len(xyz) > total:
+            generator = torch.Generator().manual_seed(0)
+            keep = torch.randperm(len(xyz), generator=generator)[:total]
+            xyz, rgb = xyz[keep], rgb[keep]
+        fill = total - len(xyz)
+        if fill > 0:
+            CONSOLE.log(f"init=triangulated: {len(xyz)} points from the training views, {fill} random points to make "
+                        f"num_random={total}")
+            xyz = torch.cat([xyz, self._random_points(fill)])
+            rgb = torch.cat([rgb, torch.rand(fill, 3)])
+        # The trainer writes it into the run's sparse_split.json, beside the split it read.
+        self.init_record = {**found.record, "used_points": total - fill, "random_points": fill}
+        return xyz, rgb.clamp(1e-4, 1 - 1e-4)
 
     def init_bounds(self) -> Tuple[torch.Tensor, torch.Tensor]:
         """Box for random init: the training frustums' bounding box when the dataparser gives it, else the scene box."""

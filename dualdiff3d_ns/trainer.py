@@ -139,12 +139,22 @@ class DualDiff3DTrainer(Trainer):
         self._twin_fork: Optional[Dict[str, Any]] = None
         with one_line_errors():
             super().setup(test_mode=test_mode)
+        self._record_initialisation()
         self.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                                   self._stop_if_signalled))
         # Before the RRO callback of the same step: the state the plain twin starts from (rro.final_guard_plain_twin).
         self.callbacks.insert(1, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self._fork_plain_twin))
         if comms.is_main_process() and isinstance(self.config, DualDiff3DTrainerConfig):
             self.config.save_config(keep_existing=False)
+
+    def _record_initialisation(self) -> None:
+        """What the model's initialisation read and found (init=triangulated) goes into the split record, so the run
+        folder's sparse_split.json lists the images it read beside the split they belong to."""
+        record = getattr(self.pipeline.model, "init_record", None)
+        outputs = getattr(self.pipeline.datamanager, "train_dataparser_outputs", None)
+        split = getattr(outputs, "sparse_split", None)
+        if record is not None and isinstance(split, dict):
+            split["initialisation"] = record
 
     def train(self) -> None:
         self._stop_signal = None

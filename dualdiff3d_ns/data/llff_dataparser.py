@@ -40,6 +40,7 @@ from dualdiff3d_ns.data.sparse_split import (
     world_fit_indices,
     log_split,
     select_views,
+    SOURCE_FILENAMES_KEY,
     sparse_split_indices,
     sparse_split_record,
 )
@@ -184,6 +185,8 @@ class LLFF(DataParser):
         # copy of a folder holding images nerfstudio would misread (palette, 1-bit, LA, CMYK).
         factor = self.config.downscale_factor or self._folder_factor(image_dir)
         to_convert = [n for n, info in zip(names, infos) if info.needs_rgb_copy]
+        # The finer files a downscaled copy comes from: an initialisation that triangulates reads those.
+        sources = [image_dir / n for n in names] if factor != self._folder_factor(image_dir) else None
         if factor != self._folder_factor(image_dir) or to_convert:
             if to_convert:
                 CONSOLE.log(f"[yellow]llff-data: {len(to_convert)} image(s) are not RGB (first: {image_dir.name}/"
@@ -220,6 +223,7 @@ class LLFF(DataParser):
             scene_box=SceneBox(aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])),
             dataparser_transform=transform,
             dataparser_scale=scale,
+            metadata={SOURCE_FILENAMES_KEY: sources} if sources is not None else {},
         )
         record = sparse_split_record(indices, image_filenames, data, self.config.split, dataparser="llff-data")
         return _Scene(

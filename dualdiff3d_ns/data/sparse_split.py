@@ -20,6 +20,7 @@ from PIL import Image
 from torch import Tensor
 
 from nerfstudio.cameras import camera_utils
+from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -44,10 +45,18 @@ __all__ = [
     "log_split",
     "val_is_held_out",
     "world_fit_indices",
+    "SplitViews",
+    "SPLIT_VIEWS_KEY",
+    "SOURCE_FILENAMES_KEY",
 ]
 
 SPLITS = ("train", "val", "test")
 SPLIT_FILE_NAME = "sparse_split.json"
+SPLIT_VIEWS_KEY = "split_views"
+"""Metadata key of a split's `SplitViews` (what the model's init may read: the training split's own views)."""
+SOURCE_FILENAMES_KEY = "source_image_filenames"
+"""Metadata key (every image of the scene, file order) of the files the training images were downscaled from, when a
+dataparser made them; `select_views` keeps the split's."""
 
 
 @dataclass
@@ -204,6 +213,25 @@ class SparseDataparserOutputs(DataparserOutputs):
             json.dump(self.sparse_split, file, indent=4)
 
 
+@dataclass
+class SplitViews:
+    """The views of one split, as the model's initialisation may read them: nothing of another split is here."""
+
+    image_filenames: List[Path]
+    """The images as training reads them."""
+    cameras: Cameras
+    """Their cameras (dataparser world frame; intrinsics at the training images' size)."""
+    source_filenames: Optional[List[Path]] = None
+    """The same images at the resolution they were downscaled from (when a dataparser made a smaller copy)."""
+    alpha_color: Optional[Tensor] = None
+    """Background that transparent images are composited onto (as training does)."""
+
+    @property
+    def read_filenames(self) -> List[Path]:
+        """What an initialisation reads: the finer source when there is one (intrinsics scale with the file size)."""
+        return list(self.source_filenames or self.image_filenames)
+
+
 def select_views(
     outputs: DataparserOutputs, indices: Sequence[int], record: Dict[str, Any], **metadata: Any
 ) -> SparseDataparserOutputs:
@@ -215,11 +243,20 @@ def select_views(
     meta = dict(outputs.metadata)
     if meta.get("depth_filenames") is not None:
         meta["depth_filenames"] = [meta["depth_filenames"][i] for i in indices]
+    sources = meta.pop(SOURCE_FILENAMES_KEY, None)
     meta.update(metadata)
     meta["sparse_split"] = record
+    image_filenames = [outputs.image_filenames[i] for i in indices]
+    cameras = outputs.cameras[idx]
+    meta[SPLIT_VIEWS_KEY] = SplitViews(
+        image_filenames=[Path(f) for f in image_filenames],
+        cameras=cameras,
+        source_filenames=[Path(sources[i]) for i in indices] if sources is not None else None,
+        alpha_color=outputs.alpha_color,
+    )
     return SparseDataparserOutputs(
-        image_filenames=[outputs.image_filenames[i] for i in indices],
-        cameras=outputs.cameras[idx],
+        image_filenames=image_filenames,
+        cameras=cameras,
         alpha_color=outputs.alpha_color,
         scene_box=outputs.scene_box,
         mask_filenames=[outputs.mask_filenames[i] for i in indices] if outputs.mask_filenames else None,

@@ -54,6 +54,16 @@ METHODS: Dict[str, BenchmarkMethod] = {
     ),
     "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
 }
+INIT = "pipeline.model.init"
+"""The model's initialisation field (random | triangulated | dataparser)."""
+INIT_VARIANTS = {
+    "random": {INIT: "random"},
+    "sparse": {INIT: "triangulated", "pipeline.model.triangulation.method": "sparse"},
+    "stereo": {INIT: "triangulated", "pipeline.model.triangulation.method": "stereo"},
+}
+"""Suffixes -init-<variant> of a method name: the same method from another initialisation (issue 22)."""
+INIT_BASES = ("dualdiff3d-plain", "dropgaussian")
+"""Methods the init table compares (each its own base: random vs triangulated on the same seed)."""
 """Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
 
 # ------------------------------------------------------------------------------------------- the teacher instrument

@@ -59,6 +59,7 @@ from .schema import (
     ABLATION,
     ABLATION_VIEWS,
     BASE_OF,
+    INIT_VARIANTS,
     IMAGE_KEYS,
     MAIN_METHODS,
     METHODS,
@@ -97,6 +98,12 @@ def resolve_method(name: str) -> BenchmarkMethod:
     teacher = teacher_method(name)
     if teacher is not None:
         return teacher
+    inner_name, sep, variant = name.rpartition("-init-")
+    if sep and inner_name:  # <method>-init-<variant>: the same method from another initialisation
+        if variant not in INIT_VARIANTS:
+            raise BenchmarkError(f"method {name!r}: init variant {variant!r} is not one of {sorted(INIT_VARIANTS)}")
+        inner = resolve_method(inner_name)
+        return BenchmarkMethod(inner.base, f"{inner.label}, init {variant}", {**inner.overrides, **INIT_VARIANTS[variant]})
     if find_preset(name) is not None:
         return BenchmarkMethod(name, name)
     return BenchmarkMethod(name, name)  # a registered method (splatfacto, ...): checked when its config is built
@@ -850,6 +857,8 @@ def collect(
         "overrides": planned.overrides,
         "config_hash": planned.config_hash,
         "split": split,
+        # What the initialisation read and found (init=triangulated): method, points, seconds, images.
+        "initialisation": split_record.get("initialisation"),
         "grid_test_image": test_image,
         "metrics": {
             **{k: metrics[k] for k in METRIC_FIELDS},
