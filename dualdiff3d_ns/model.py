@@ -103,6 +103,8 @@ class DualDiff3DModelConfig(SplatfactoModelConfig):
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not ok(value):
                 flag = "--pipeline.model." + name.replace("_", "-")
                 raise ModelConfigError(f"pipeline.model.{name}={value!r}: must be {expected}; set {flag}")
+        if self.init == "triangulated":
+            self.triangulation.check()
         if self.use_bilateral_grid:
             raise ModelConfigError(
                 "pipeline.model.use_bilateral_grid=True is not supported by dualdiff3d (sparse views cannot "

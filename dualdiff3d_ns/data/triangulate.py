@@ -24,6 +24,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Sequence, Tuple
@@ -71,6 +72,8 @@ class TriangulationConfig:
     """Views that must see a point (2 = pairs count)."""
     min_angle_deg: float = 1.0
     """Smallest triangulation angle of a kept point (degrees): points with a shorter baseline have no usable depth."""
+    stereo_neighbors: int = 4
+    """stereo: each view is swept against this many other views, the closest first (3 views: both others)."""
     stereo_agreement: float = 0.02
     """stereo: relative depth difference within which a third view agrees with a pair's depth."""
     stereo_window: int = 7
@@ -83,6 +86,26 @@ class TriangulationConfig:
     """stereo: at most this many points from each reference view (a uniform subset)."""
     cache_dir: Optional[Path] = None
     """Where points are cached (None: $XDG_CACHE_HOME or ~/.cache, under dualdiff3d_ns/init)."""
+
+    def check(self, prefix: str = "pipeline.model.triangulation") -> None:
+        """TriangulationError naming the first field out of its range and its flag."""
+        ranges = (("max_image_size", 16, "an integer >= 16 (pixels)"), ("max_num_features", 1, "an integer >= 1"),
+                  ("epipolar_px", 0.0, "> 0 (pixels)"), ("match_ratio", 0.0, "in (0, 1]"),
+                  ("max_reprojection_px", 0.0, "> 0 (pixels)"), ("min_track_length", 2, "an integer >= 2"),
+                  ("min_angle_deg", -1e-9, ">= 0 (degrees)"), ("stereo_window", 3, "an odd integer >= 3"),
+                  ("stereo_num_depths", 2, "an integer >= 2"), ("stereo_min_zncc", -1.0, "in (-1, 1]"),
+                  ("stereo_neighbors", 2, "an integer >= 2 (two depth maps must agree)"),
+                  ("stereo_agreement", 0.0, "> 0 (relative depth)"), ("stereo_max_points_per_view", 1, ">= 1"))
+        for name, low, expected in ranges:
+            value = getattr(self, name)
+            strict = isinstance(low, float)
+            bad = (not isinstance(value, (int, float)) or isinstance(value, bool)
+                   or (value <= low if strict else value < low)
+                   or (name == "match_ratio" and value > 1) or (name == "stereo_min_zncc" and value > 1)
+                   or (name == "stereo_window" and value % 2 == 0))
+            if bad:
+                flag = f"--{prefix}.{name}".replace("_", "-")
+                raise TriangulationError(f"{prefix}.{name}={value!r}: must be {expected}; set {flag}")
 
 
 @dataclass
@@ -170,7 +193,9 @@ def _fundamental(a: _View, b: _View) -> np.ndarray:
 def _features(views: List[_View], config: TriangulationConfig) -> List[Tuple[np.ndarray, np.ndarray]]:
     options = pycolmap.FeatureExtractionOptions()
     options.sift.max_num_features = config.max_num_features
-    sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
+    with warnings.catch_warnings():  # pycolmap 4.2 marks Sift deprecated; its successor returns no arrays yet
+        warnings.simplefilter("ignore", DeprecationWarning)
+        sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
     feats = []
     for view in views:
         gray = np.ascontiguousarray(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY))
@@ -364,7 +389,9 @@ def _stereo(views: List[_View], config: TriangulationConfig) -> Tuple[np.ndarray
             continue
         near, far = np.percentile(z, 2) * 0.8, np.percentile(z, 98) * 1.25
         depths = 1.0 / np.linspace(1.0 / near, 1.0 / far, config.stereo_num_depths)  # uniform in inverse depth
-        maps = np.stack([_sweep_depth(ref, other, depths, config) for j, other in enumerate(views) if j != i])
+        others = sorted((j for j in range(len(views)) if j != i),
+                        key=lambda j: float(np.linalg.norm(views[j].center - ref.center)))[:config.stereo_neighbors]
+        maps = np.stack([_sweep_depth(ref, views[j], depths, config) for j in others])
         agree = np.zeros(maps.shape[1:], dtype=bool)
         fused = np.full(maps.shape[1:], np.nan)
         for p in range(len(maps)):

@@ -25,6 +25,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.figures import pyplot, save_figure
 from .schema import ABLATION, BASE_OF, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
+from .init_report import init_sections, is_init_record
 from .teacher_report import is_teacher_record, teacher_sections
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
@@ -512,8 +513,9 @@ def _group_sections(inputs: Inputs, records: List[Dict[str, Any]], assets: Path,
     parts = ["", f"## {GROUP_TITLES[kind]}", "",
              f"{len(records)} finished runs, {dates[0]} to {dates[-1]}; card: {', '.join(cards)}; host: "
              f"{', '.join(hosts)}; scale: {', '.join(scales)}; commit: {', '.join(c[:12] for c in commits)}."]
-    teacher_parts = teacher_sections(records, assets, tag)  # the teacher rows have their own section
-    records = [r for r in records if not is_teacher_record(r)]
+    teacher_parts = teacher_sections(records, assets, tag)  # the teacher and init rows have their own sections
+    init_parts = init_sections(records)
+    records = [r for r in records if not is_teacher_record(r) and not is_init_record(r)]
     main_methods = [m for m in MAIN_METHODS if any(r["method"] == m for r in records)]
     listed = [m for m in METHODS if any(r["method"] == m for r in records)]
     others = sorted({r["method"] for r in records} - set(METHODS) - {a.preset for a in ABLATION})
@@ -540,7 +542,7 @@ def _group_sections(inputs: Inputs, records: List[Dict[str, Any]], assets: Path,
             grid = image_grid(inputs, records, scene, assets / f"grid-{tag}-{scene}.png", main_methods)
             if grid:
                 parts += [f"![{scene}]({rel(grid)})", ""]
-    return parts + teacher_parts
+    return parts + init_parts + teacher_parts
 
 
 def write_report(inputs: Inputs, out: Path, preamble: Optional[str] = None) -> Path:

@@ -62,8 +62,6 @@ INIT_VARIANTS = {
     "stereo": {INIT: "triangulated", "pipeline.model.triangulation.method": "stereo"},
 }
 """Suffixes -init-<variant> of a method name: the same method from another initialisation (issue 22)."""
-INIT_BASES = ("dualdiff3d-plain", "dropgaussian")
-"""Methods the init table compares (each its own base: random vs triangulated on the same seed)."""
 """Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
 
 # ------------------------------------------------------------------------------------------- the teacher instrument
