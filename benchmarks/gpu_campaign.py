@@ -9,8 +9,8 @@ finished. Back on the dev machine `--unpack DIR` extracts the tars into the stat
     a  refiner latency: SD-Turbo size, random weights, bf16; DualDiff vs Difix-mode, K = 1 / 3, 512² and 504x378,
        peak VRAM, eager / CUDA graph / torch.compile (benchmarks/refiner_latency.py)
     s  3DGS step time, each run alone on the GPU: dualdiff3d-plain vs splatfacto (benchmarks/train_compare.py)
-    b  fern, 3 views: dualdiff3d-plain / Difix-mode / DualDiff3D / splatfacto at a 10k-iteration schedule, the four
-       runs sharing the GPU at once (their step times are marked shared)
+    b  fern, 3 views: dualdiff3d-plain (triangulated init) / the same from random points / Difix-mode / DualDiff3D /
+       splatfacto at a 10k-iteration schedule, the runs sharing the GPU at once (their step times are marked shared)
     c  the same on flower
     d  DropGaussian and DualDiff3D + DropGaussian on fern and flower
     e  fern at the paper's 60k schedule (resumes from the checkpoint the harness keeps, when one comes back)
@@ -83,7 +83,8 @@ def plan(args: argparse.Namespace, work: Path) -> List[Step]:
                "--md", str(work / "a" / "refiner_latency.md"), "--budget-s", "60" if tiny else str(args.latency_budget_s)]
     if tiny:
         latency += ["--tiny", "--cpu", "--sections", "E"]
-    main = ["dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d", "splatfacto"]
+    # dualdiff3d-plain starts from triangulated points (the default init); -init-random is the paper's setting.
+    main = ["dualdiff3d-plain", "dualdiff3d-plain-init-random", "dualdiff3d-difix", "dualdiff3d", "splatfacto"]
     drop = [(scene, m) for scene in ("fern", "flower") for m in ("dropgaussian", "dropgaussian-dualdiff3d")]
     scenes = {"b": "fern", "c": "flower"}
     if tiny:  # the CPU dry run: every step, one or two runs each (splatfacto calls .cuda(): GPU only)

@@ -72,11 +72,12 @@ class DualDiff3DModelConfig(SplatfactoModelConfig):
     _target: Type = field(default_factory=lambda: DualDiff3DModel)
     rasterizer_backend: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat on CUDA when its extension loads, else the pure-torch rasterizer; torch works on any device."""
-    init: InitMethod = "random"
-    """Initial Gaussians. random: num_random points in the training frustums' bounding box (the paper's tables);
-    triangulated: points triangulated from the training views and their known poses (`triangulation`), topped up
-    with random points to num_random; dataparser: the SfM points a dataparser gives (COLMAP scenes: triangulated from
-    every image, test views included; random when there are none)."""
+    init: InitMethod = "triangulated"
+    """Initial Gaussians. triangulated: points triangulated from the training views and their known poses
+    (`triangulation`; needs a dataparser of this plugin), topped up with random points to num_random; random:
+    num_random points in the training frustums' bounding box (the paper's tables: preset paper-random-init);
+    dataparser: the SfM points a dataparser gives (COLMAP scenes: triangulated from every image, test views included;
+    random when there are none). Measured at the CPU scale: docs/results.md, "Initialisation"."""
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     """init=triangulated: how the points are found (dualdiff3d_ns.data.triangulate)."""
     random_init: Optional[bool] = None

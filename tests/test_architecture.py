@@ -31,7 +31,7 @@ ALLOWED: Dict[str, Set[str]] = {
     "rasterize": {"base"},
     "data": {"base", "rasterize"},
     "refiner": {"base"},
-    "model": {"base", "rasterize"},
+    "model": {"base", "rasterize", "data"},  # data: the training views its initialisation triangulates
     "rro": {"base", "refiner"},
     "methods": {"base", "rasterize", "data", "model", "rro"},
     "jobs": {"base", "rasterize", "data", "refiner", "model", "rro", "methods", "jobs"},

@@ -14,7 +14,7 @@ from dualdiff3d_ns.model import DualDiff3DModelConfig
 
 
 def make_model(**overrides):
-    settings = dict(rasterizer_backend="torch", num_random=300, sh_degree=0, num_downscales=0)
+    settings = dict(rasterizer_backend="torch", init="random", num_random=300, sh_degree=0, num_downscales=0)
     config = DualDiff3DModelConfig(**{**settings, **overrides})
     aabb = torch.tensor([[-1.0, -1.0, -3.0], [1.0, 1.0, -1.0]])
     return config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb})

@@ -29,7 +29,7 @@ W, H = 24, 16
 
 def _model():
     aabb = torch.tensor([[-1.0, -1.0, -3.0], [1.0, 1.0, -1.0]])
-    config = DualDiff3DModelConfig(rasterizer_backend="torch", num_random=200, sh_degree=0, num_downscales=0)
+    config = DualDiff3DModelConfig(rasterizer_backend="torch", init="random", num_random=200, sh_degree=0, num_downscales=0)
     return config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb})
 
 

@@ -80,7 +80,7 @@ def test_the_viewer_finds_the_control_on_a_dualdiff3d_pipeline():
     from dualdiff3d_ns.model import DualDiff3DModelConfig
 
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-    model = DualDiff3DModelConfig(rasterizer_backend="torch", num_random=10, viewer_start_camera=1).setup(
+    model = DualDiff3DModelConfig(rasterizer_backend="torch", init="random", num_random=10, viewer_start_camera=1).setup(
         scene_box=SceneBox(aabb=aabb), num_train_data=2, metadata={"init_aabb": aabb})
     pipeline = torch.nn.Module()
     pipeline.model = model

@@ -55,7 +55,7 @@ class TriangulationError(DataError):
 class TriangulationConfig:
     """Settings of `init = triangulated` (points from the training views and their known poses)."""
 
-    method: Literal["sparse", "stereo"] = "sparse"
+    method: Literal["sparse", "stereo"] = "stereo"
     """sparse: SIFT + pose-guided matching + pycolmap triangulation; stereo: those plus plane-sweep depth kept where a
     third view agrees (three or more views)."""
     max_image_size: int = 1024

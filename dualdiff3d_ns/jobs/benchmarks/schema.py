@@ -62,6 +62,17 @@ INIT_VARIANTS = {
     "stereo": {INIT: "triangulated", "pipeline.model.triangulation.method": "stereo"},
 }
 """Suffixes -init-<variant> of a method name: the same method from another initialisation (issue 22)."""
+INIT_SEPARATOR = "-init-"
+
+
+def init_variant(name: str) -> "Tuple[str, str] | None":
+    """(method, variant) of a ``<method>-init-<variant>`` row name, None for any other name."""
+    method, sep, variant = name.rpartition(INIT_SEPARATOR)
+    if not sep or not method:
+        return None
+    if variant not in INIT_VARIANTS:
+        raise BenchmarkError(f"method {name!r}: init variant {variant!r} is not one of {sorted(INIT_VARIANTS)}")
+    return method, variant
 """Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
 
 # ------------------------------------------------------------------------------------------- the teacher instrument

@@ -61,6 +61,7 @@ from .schema import (
     BASE_OF,
     INIT_VARIANTS,
     IMAGE_KEYS,
+    init_variant,
     MAIN_METHODS,
     METHODS,
     METRIC_FIELDS,
@@ -98,10 +99,9 @@ def resolve_method(name: str) -> BenchmarkMethod:
     teacher = teacher_method(name)
     if teacher is not None:
         return teacher
-    inner_name, sep, variant = name.rpartition("-init-")
-    if sep and inner_name:  # <method>-init-<variant>: the same method from another initialisation
-        if variant not in INIT_VARIANTS:
-            raise BenchmarkError(f"method {name!r}: init variant {variant!r} is not one of {sorted(INIT_VARIANTS)}")
+    found = init_variant(name)
+    if found is not None:  # <method>-init-<variant>: the same method from another initialisation
+        inner_name, variant = found
         inner = resolve_method(inner_name)
         return BenchmarkMethod(inner.base, f"{inner.label}, init {variant}", {**inner.overrides, **INIT_VARIANTS[variant]})
     if find_preset(name) is not None:
