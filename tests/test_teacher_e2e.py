@@ -18,7 +18,11 @@ ITERS = 160  # 80 plain, then 4 rounds every 20 (validation every 5); the teache
 TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
         "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
         "--set", "pipeline.model.warmup_length=10", "--set", "pipeline.model.refine_every=10",
-        "--set", "pipeline.model.sh_degree_interval=40", "--set", "pipeline.datamanager.rro.psf.num_candidates=4"]
+        "--set", "pipeline.model.sh_degree_interval=40", "--set", "pipeline.datamanager.rro.psf.num_candidates=4",
+        # Random initial points: the regime this study is about, a student that its teacher clearly beats. From
+        # triangulated points the 3-view student already matches the 14-view teacher here (measured 2026-12-18:
+        # 26.58 vs 26.77 dB), so there would be nothing to transfer.
+        "--set", "pipeline.model.init=random"]
 ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
 
 

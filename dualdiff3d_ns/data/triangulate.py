@@ -43,7 +43,7 @@ __all__ = ["TriangulationConfig", "TriangulatedPoints", "triangulate_views", "co
 
 OPENGL_TO_COLMAP = np.diag([1.0, -1.0, -1.0])
 """Camera axes: nerfstudio's (OpenGL: x right, y up, looking down -z) to COLMAP's (x right, y down, looking down +z)."""
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 """Part of every cache key: bump it when what a setting computes changes."""
 
 
@@ -236,10 +236,11 @@ def _guided_matches(fa, fb, F: np.ndarray, config: TriangulationConfig) -> np.nd
 
 
 def _tracks(num_views: int, feats, matches: Dict[Tuple[int, int], np.ndarray]) -> List[List[Tuple[int, int]]]:
-    """Union of the pairwise matches into tracks [(view, keypoint), ...]; a track with two keypoints of one view is
-    inconsistent and dropped."""
+    """Tracks [(view, keypoint), ...] from the pairwise matches: two tracks are joined only when they share no view
+    (as COLMAP's track builder does), so a wrong match splits a track instead of spoiling it."""
     offsets = np.cumsum([0] + [len(f[0]) for f in feats])
     parent = list(range(int(offsets[-1])))
+    views_of: Dict[int, set] = {}
 
     def find(x: int) -> int:
         while parent[x] != x:
@@ -247,25 +248,24 @@ def _tracks(num_views: int, feats, matches: Dict[Tuple[int, int], np.ndarray]) -
             x = parent[x]
         return x
 
-    for (a, b), m in matches.items():
+    def view_of(node: int) -> int:
+        return int(np.searchsorted(offsets, node, side="right") - 1)
+
+    members: Dict[int, List[int]] = {}
+    for (a, b), m in sorted(matches.items()):
         for ia, ib in m:
-            ra, rb = find(int(offsets[a] + ia)), find(int(offsets[b] + ib))
-            if ra != rb:
-                parent[ra] = rb
-    groups: Dict[int, List[Tuple[int, int]]] = {}
-    for (a, b), m in matches.items():
-        for view, idx in ((a, m[:, 0]), (b, m[:, 1])):
-            for i in idx:
-                node = int(offsets[view] + i)
-                groups.setdefault(find(node), [])
-                groups[find(node)].append((view, int(i)))
-    tracks = []
-    for obs in groups.values():
-        obs = sorted(set(obs))
-        views_seen = [v for v, _ in obs]
-        if len(views_seen) == len(set(views_seen)):
-            tracks.append(obs)
-    return tracks
+            na, nb = int(offsets[a] + ia), int(offsets[b] + ib)
+            ra, rb = find(na), find(nb)
+            if ra == rb:
+                continue
+            va, vb = views_of.get(ra, {view_of(na)}), views_of.get(rb, {view_of(nb)})
+            if va & vb:
+                continue
+            parent[ra] = rb
+            views_of[rb] = va | vb
+            members[rb] = members.pop(ra, [na]) + members.get(rb, [nb])
+            views_of.pop(ra, None)
+    return [sorted((view_of(n), int(n - offsets[view_of(n)])) for n in nodes) for nodes in members.values()]
 
 
 def _sparse(views: List[_View], config: TriangulationConfig) -> Tuple[np.ndarray, np.ndarray, Dict]:

@@ -245,7 +245,8 @@ CPU_MODEL = {
     "pipeline.model.stop_split_at": 300,
 }
 """3DGS settings of the CPU scale (the refiner triplets' recipe, docs/refiner.md, with densification stopped earlier):
-the pure-torch rasterizer, full resolution from the start, 3,000 random initial Gaussians, densification every 50
+the pure-torch rasterizer, full resolution from the start, 3,000 initial Gaussians (random ones measured below),
+densification every 50
 iterations from 100 to 300, which holds fern at about 4.5k Gaussians (measured 2026-12-17 at 1,000 iterations: plain fern 16.67 dB in
 7.7 min beside a second run; densifying to 500 with a doubled gradient threshold grew 15.5k Gaussians at 0.8 s a step)."""
 
