@@ -158,10 +158,29 @@ def test_cpu_and_gpu_figures_get_their_own_sections_and_rows_name_their_validati
     cpu, gpu = text.split("## GPU (gsplat)")
     assert "## CPU" in cpu and "18.00" not in cpu and "18.00" in gpu
     every, against = cpu.split("### Against its own base")
-    rows = {line.split(" | ")[1]: line for line in every.splitlines() if line.startswith("| fern | ")}
+    rows = {line.split(" | ")[2]: line for line in every.splitlines() if line.startswith("| fern | 3 | ")}
     assert "17.20 ± 0.20" in rows["3DGS"] and "none (real views only)" in rows["3DGS"] and "0/1" in rows["3DGS"]
     assert "held-out" in rows["DualDiff3D"] and "best, final" in rows["DualDiff3D"] and "30 / 15 + 28 / 17" in rows["DualDiff3D"]
     assert "| train |" in rows["DualDiff3D (val: train)"]
     base = next(line for line in against.splitlines() if line.startswith("| fern | DualDiff3D | 3DGS"))
     # seed 0: 16.5 - 17.0 = -0.5, seed 1: 17.6 - 17.4 = +0.2 -> mean -0.15 ± 0.35, below on one seed
     assert "-0.15 ± 0.35" in base and "1 of 2 seeds" in base
+
+
+def test_a_run_is_named_by_how_it_was_initialised():
+    """Whatever the default init was when a run ran, the report's names say it: a bare method is random points."""
+    from dualdiff3d_ns.jobs.benchmarks.init_report import init_table, normalised
+
+    def rec(method, init, psnr, lpips, label="3DGS"):
+        return {"method": method, "label": label, "scene": "fern", "views": 3, "seed": 0, "iterations": 600,
+                "initialisation": None if init is None else {"method": init, "points": 9, "used_points": 9,
+                                                             "random_points": 1, "seconds": 1.0},
+                "metrics": {"psnr": psnr, "ssim": 0.5, "lpips": lpips}, "status": "ok"}
+
+    new_default = rec("dualdiff3d-plain", "stereo", 24.0, 0.10)  # after the default became triangulated
+    paper = rec("dualdiff3d-plain-init-random", None, 17.0, 0.35, label="3DGS, init random")
+    assert normalised(new_default)["method"] == "dualdiff3d-plain-init-stereo"
+    assert normalised(new_default)["label"] == "3DGS, init stereo"
+    assert normalised(paper)["method"] == "dualdiff3d-plain" and normalised(paper)["label"] == "3DGS"
+    table = init_table([normalised(new_default), normalised(paper)])
+    assert "| fern | 3 | dualdiff3d-plain | 0 | stereo | 9 + 1 (of 9) | 1.0 | 24.00 | 0.500 | 0.100 | +7.00 | -0.250 |" in table

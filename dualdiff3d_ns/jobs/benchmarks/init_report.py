@@ -25,6 +25,21 @@ def init_of(record: Mapping[str, Any]) -> str:
     return info.get("method", "triangulated") if isinstance(info, dict) else "random"
 
 
+def normalised(record: Mapping[str, Any]) -> Dict[str, Any]:
+    """The record under a name that says its initialisation, whatever the default was when it ran: a bare method
+    name means random points (as in every table before triangulated became the default), any other init is a
+    ``-init-<variant>`` row (``dualdiff3d-plain`` from stereo points -> ``dualdiff3d-plain-init-stereo``)."""
+    out = dict(record)
+    init = init_of(record)
+    base = family(record["method"])
+    name = base if init == "random" else f"{base}-init-{init}"
+    if name != record["method"]:
+        out["method"] = name
+        label = str(record.get("label", base)).split(", init ")[0]
+        out["label"] = label if init == "random" else f"{label}, init {init}"
+    return out
+
+
 def _key(record: Mapping[str, Any]) -> Tuple:
     return (record["scene"], record["views"], family(record["method"]), record["seed"], record["iterations"])
 

@@ -25,7 +25,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.figures import pyplot, save_figure
 from .schema import ABLATION, BASE_OF, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
-from .init_report import init_sections, is_init_record
+from .init_report import init_sections, normalised
 from .teacher_report import is_teacher_record, teacher_sections
 
 # ------------------------------------------------------------------------------------- the paper's numbers (reported)
@@ -101,7 +101,7 @@ def load_inputs(paths: Sequence[Path]) -> Inputs:
 def latest_ok(records: Iterable[Mapping[str, Any]]) -> List[Dict[str, Any]]:
     """One record per (scene, views, method, seed): the last finished one (later files and lines win)."""
     chosen: Dict[Tuple, Dict[str, Any]] = {}
-    for r in records:
+    for r in map(normalised, records):  # a method name says its initialisation (init_report.normalised)
         if r["status"] == "ok":
             chosen[(machine_kind(r), r.get("scale", "paper"), r["scene"], r["views"], r["method"], r["seed"])] = dict(r)
     return list(chosen.values())
@@ -296,25 +296,24 @@ def _validation_of(rows: Sequence[Mapping[str, Any]]) -> str:
 
 def rows_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str:
     """Every method on every scene: metrics (mean ± half-range over seeds), validation views and cost."""
-    lines = ["| Scene | Method | Validation views | Seeds | PSNR↑ | SSIM↑ | LPIPS↓ | Wall (mean) | In rounds | "
-             "Accepted / rejected views | Rollbacks | Final guard kept |", "|" + "---|" * 12]
-    for scene in sorted({r["scene"] for r in records}):
-        for m in methods:
-            rows = sorted((r for r in records if r["scene"] == scene and r["method"] == m), key=lambda r: r["seed"])
-            if not rows:
-                continue
-            metric = lambda k: [r["metrics"][k] for r in rows]  # noqa: E731
-            rro = [r for r in rows if r.get("refine_rounds") is not None]
-            guards = [r["final_guard"]["kept"] for r in rro if r.get("final_guard")]
-            lines.append("| " + " | ".join([
-                scene, label_of(m, records), _validation_of(rows), "/".join(str(r["seed"]) for r in rows),
-                _spread(metric("psnr"), 2), _spread(metric("ssim"), 3), _spread(metric("lpips"), 3),
-                _minutes(_mean([r["wall_s"] for r in rows])),
-                _minutes(_mean([r.get("refine_s") for r in rro])) if rro else "–",
-                " + ".join(f"{r.get('accepted_views')} / {r.get('rejected_views')}" for r in rro) if rro else "–",
-                " + ".join(str(r.get("rollbacks")) for r in rro) if rro else "–",
-                ", ".join(guards) if guards else "–",
-            ]) + " |")
+    lines = ["| Scene | Views | Method | Validation views | Seeds | PSNR↑ | SSIM↑ | LPIPS↓ | Wall (mean) | In rounds | "
+             "Accepted / rejected views | Rollbacks | Final guard kept |", "|" + "---|" * 13]
+    for scene, views, m in sorted({(r["scene"], r["views"], r["method"]) for r in records if r["method"] in methods},
+                                  key=lambda k: (k[0], k[1], list(methods).index(k[2]))):
+        rows = sorted((r for r in records if r["scene"] == scene and r["views"] == views and r["method"] == m),
+                      key=lambda r: r["seed"])
+        metric = lambda k: [r["metrics"][k] for r in rows]  # noqa: E731
+        rro = [r for r in rows if r.get("refine_rounds") is not None]
+        guards = [r["final_guard"]["kept"] for r in rro if r.get("final_guard")]
+        lines.append("| " + " | ".join([
+            scene, str(views), label_of(m, records), _validation_of(rows), "/".join(str(r["seed"]) for r in rows),
+            _spread(metric("psnr"), 2), _spread(metric("ssim"), 3), _spread(metric("lpips"), 3),
+            _minutes(_mean([r["wall_s"] for r in rows])),
+            _minutes(_mean([r.get("refine_s") for r in rro])) if rro else "–",
+            " + ".join(f"{r.get('accepted_views')} / {r.get('rejected_views')}" for r in rro) if rro else "–",
+            " + ".join(str(r.get("rollbacks")) for r in rro) if rro else "–",
+            ", ".join(guards) if guards else "–",
+        ]) + " |")
     return "\n".join(lines) + (
         "\n\n- ± is half the range over the seeds listed. Validation views: the real views the RRO loop's rollback "
         "and final guard validate on (" + "; ".join(f"{k}: {v}" for k, v in VALIDATION_LABELS.items()) + "); the "
@@ -515,7 +514,7 @@ def _group_sections(inputs: Inputs, records: List[Dict[str, Any]], assets: Path,
              f"{', '.join(hosts)}; scale: {', '.join(scales)}; commit: {', '.join(c[:12] for c in commits)}."]
     teacher_parts = teacher_sections(records, assets, tag)  # the teacher and init rows have their own sections
     init_parts = init_sections(records)
-    records = [r for r in records if not is_teacher_record(r) and not is_init_record(r)]
+    records = [r for r in records if not is_teacher_record(r)]
     main_methods = [m for m in MAIN_METHODS if any(r["method"] == m for r in records)]
     listed = [m for m in METHODS if any(r["method"] == m for r in records)]
     others = sorted({r["method"] for r in records} - set(METHODS) - {a.preset for a in ABLATION})
