@@ -222,3 +222,24 @@ def test_an_out_of_range_setting_is_one_line_naming_the_flag():
     with pytest.raises(ValueError, match=r"pipeline\.model\.triangulation\.stereo_neighbors=1: must be an integer "
                                          r">= 2 .*--pipeline\.model\.triangulation\.stereo-neighbors"):
         config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb})
+
+
+def test_the_deprecated_random_init_flag_still_chooses_the_init(tmp_path):
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    config = DualDiff3DModelConfig(rasterizer_backend="torch", random_init=True, num_random=50)  # init stays default
+    model = config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb})
+    assert model.init_method() == "random" and model.num_points == 50 and model.init_record is None
+    seeds = (torch.rand(6, 3), torch.full((6, 3), 200, dtype=torch.uint8))
+    config = DualDiff3DModelConfig(rasterizer_backend="torch", random_init=False)
+    model = config.setup(scene_box=SceneBox(aabb=aabb), num_train_data=3, metadata={"init_aabb": aabb},
+                         seed_points=seeds)
+    assert model.init_method() == "dataparser" and model.num_points == 6
+
+
+def test_the_paper_random_init_preset_is_dualdiff3d_from_random_points():
+    from dualdiff3d_ns.method_configs import build_trainer_config, load_preset
+
+    assert build_trainer_config("dualdiff3d").pipeline.model.init == "triangulated"
+    assert build_trainer_config("dualdiff3d-plain").pipeline.model.triangulation.method == "stereo"
+    preset = load_preset("paper-random-init")
+    assert preset.method_name == "dualdiff3d" and preset.pipeline.model.init == "random"

@@ -78,6 +78,10 @@ def test_train_writes_config_checkpoint_and_split(trained):
     split = json.loads((run_dir / "sparse_split.json").read_text())
     assert len(split["train"]) == 6
     assert not set(split["train"]) & set(split["test"]) and not set(split["val"]) & set(split["test"])
+    # The default initialisation read the six training images and nothing else, and says so beside the split.
+    init = split["initialisation"]
+    assert sorted(Path(p).name for p in init["images"]) == sorted(split["image_filenames"]["train"])
+    assert init["method"] == "stereo" and init["used_points"] > 0
 
 
 def test_eval_reports_metrics_and_training_learns(workdir, sample_scene, trained):
