@@ -56,10 +56,12 @@ METHODS: Dict[str, BenchmarkMethod] = {
 }
 INIT = "pipeline.model.init"
 """The model's initialisation field (random | triangulated | dataparser)."""
+TRIANGULATION = "pipeline.model.triangulation"
+"""Where init=triangulated's settings (dualdiff3d_ns.data.triangulate.TriangulationConfig) sit."""
 INIT_VARIANTS = {
     "random": {INIT: "random"},
-    "sparse": {INIT: "triangulated", "pipeline.model.triangulation.method": "sparse"},
-    "stereo": {INIT: "triangulated", "pipeline.model.triangulation.method": "stereo"},
+    "sparse": {INIT: "triangulated", f"{TRIANGULATION}.method": "sparse"},
+    "stereo": {INIT: "triangulated", f"{TRIANGULATION}.method": "stereo"},
 }
 """Suffixes -init-<variant> of a method name: the same method from another initialisation (issue 22)."""
 INIT_SEPARATOR = "-init-"

@@ -59,8 +59,10 @@ from .schema import (
     ABLATION,
     ABLATION_VIEWS,
     BASE_OF,
+    INIT,
     INIT_VARIANTS,
     IMAGE_KEYS,
+    TRIANGULATION,
     init_variant,
     MAIN_METHODS,
     METHODS,
@@ -523,7 +525,13 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
         if not has_field(config, dotted):
             hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
             raise BenchmarkError(f"method {run.method!r} ({method.base}): no field {dotted!r}{hint}")
-    identity = {"base": Path(method.base).name, "scene": run.scene_name, "overrides": overrides}
+    identity: Dict[str, Any] = {"base": Path(method.base).name, "scene": run.scene_name, "overrides": overrides}
+    # A default that decides what a run is belongs to its identity too: the initialisation (random until issue 22,
+    # so random runs keep their earlier ids and a run of the triangulated default is never taken for one of them).
+    init = overrides.get(INIT, get_field(config, INIT, None))
+    if init not in (None, "random"):
+        how = f"{TRIANGULATION}.method"
+        identity["init"] = [init, overrides.get(how, get_field(config, how, None))]
     digest = hashlib.sha1(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:8]
     return PlannedRun(run, method, overrides, digest, method_name=config.method_name)
 
