@@ -200,6 +200,7 @@ class DualDiff3DModel(SplatfactoModel):
                 colors = self.seed_points[1].float().cpu() / 255.0 if self.seed_points[1].shape[0] > 0 else None
                 CONSOLE.log(f"Initialising {means.shape[0]} Gaussians from the dataparser's SfM points (for a COLMAP "
                             "scene triangulated from every image, test views included)")
+                self.init_record = {"method": "dataparser", "points": int(means.shape[0])}
                 return means, colors
             CONSOLE.log("[yellow]init=dataparser but the dataparser gave no SfM points: using random points")
         if method == "triangulated":
@@ -227,7 +228,7 @@ class DualDiff3DModel(SplatfactoModel):
         total = self.config.num_random
         xyz = torch.from_numpy(found.xyz).float()
         rgb = torch.from_numpy(found.rgb).float() / 255.0
-        if len(xyz) > total:
+        if len(xyz) > total:  # the same subset for every seed: a scene's initial points do not vary by seed
             generator = torch.Generator().manual_seed(0)
             keep = torch.randperm(len(xyz), generator=generator)[:total]
             xyz, rgb = xyz[keep], rgb[keep]

@@ -32,8 +32,10 @@ from typing import Dict, List, Literal, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 import pycolmap
+import torch
 from PIL import Image
 
+from nerfstudio.cameras.cameras import CameraType
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.data.errors import DataError
@@ -43,8 +45,10 @@ __all__ = ["TriangulationConfig", "TriangulatedPoints", "triangulate_views", "co
 
 OPENGL_TO_COLMAP = np.diag([1.0, -1.0, -1.0])
 """Camera axes: nerfstudio's (OpenGL: x right, y up, looking down -z) to COLMAP's (x right, y down, looking down +z)."""
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 """Part of every cache key: bump it when what a setting computes changes."""
+MATCH_CHUNK = 1024
+"""Features of one view matched at a time (a [1024, N] float32 distance block)."""
 
 
 class TriangulationError(DataError):
@@ -66,6 +70,9 @@ class TriangulationConfig:
     """Guided matching: a match lies within this distance (pixels at the read size) of the other's epipolar line."""
     match_ratio: float = 0.85
     """Lowe's ratio among the candidates on the epipolar band (best / second-best descriptor distance)."""
+    max_descriptor_distance: float = 0.7
+    """A match's descriptors are at most this far apart (L2 of unit SIFT vectors; COLMAP's max_distance): with a
+    single candidate on the band the ratio test cannot reject it, and on the epipolar line any match triangulates."""
     max_reprojection_px: float = 2.0
     """Every kept observation of a point reprojects within this (pixels at the read size)."""
     min_track_length: int = 2
@@ -91,6 +98,7 @@ class TriangulationConfig:
         """TriangulationError naming the first field out of its range and its flag."""
         ranges = (("max_image_size", 16, "an integer >= 16 (pixels)"), ("max_num_features", 1, "an integer >= 1"),
                   ("epipolar_px", 0.0, "> 0 (pixels)"), ("match_ratio", 0.0, "in (0, 1]"),
+                  ("max_descriptor_distance", 0.0, "> 0 (L2 between unit SIFT descriptors)"),
                   ("max_reprojection_px", 0.0, "> 0 (pixels)"), ("min_track_length", 2, "an integer >= 2"),
                   ("min_angle_deg", -1e-9, ">= 0 (degrees)"), ("stereo_window", 3, "an odd integer >= 3"),
                   ("stereo_num_depths", 2, "an integer >= 2"), ("stereo_min_zncc", -1.0, "in (-1, 1]"),
@@ -100,6 +108,7 @@ class TriangulationConfig:
             value = getattr(self, name)
             strict = isinstance(low, float)
             bad = (not isinstance(value, (int, float)) or isinstance(value, bool)
+                   or (not strict and not isinstance(value, int))
                    or (value <= low if strict else value < low)
                    or (name == "match_ratio" and value > 1) or (name == "stereo_min_zncc" and value > 1)
                    or (name == "stereo_window" and value % 2 == 0))
@@ -155,7 +164,14 @@ class _View:
 def _read_views(views: SplitViews, config: TriangulationConfig) -> List[_View]:
     out = []
     cams = views.cameras
+    distortion = getattr(cams, "distortion_params", None)
     for i, path in enumerate(views.read_filenames):
+        if int(cams.camera_type[i]) != CameraType.PERSPECTIVE.value or (
+                distortion is not None and bool(torch.any(distortion[i] != 0))):
+            raise TriangulationError(
+                f"init=triangulated: {Path(path).name} has a {CameraType(int(cams.camera_type[i])).name.lower()} "
+                "camera or lens distortion; triangulation needs undistorted pinhole images (undistort them, or use "
+                "--pipeline.model.init random)")
         try:
             with Image.open(path) as img:
                 img.load()
@@ -223,19 +239,32 @@ def _guided_matches(fa, fb, F: np.ndarray, config: TriangulationConfig) -> np.nd
     (xa, da), (xb, db) = fa, fb
     if len(xa) < 1 or len(xb) < 1:
         return np.zeros((0, 2), dtype=np.int64)
-    dist = np.sqrt(np.clip(2.0 - 2.0 * (da @ db.T), 0.0, None))
-    dist[_epipolar_distance(F, xa, xb) > config.epipolar_px] = np.inf
-    order_a = np.argsort(dist, axis=1)[:, :2]
-    best_a = order_a[:, 0]
-    rows = np.arange(len(xa))
-    d1 = dist[rows, best_a]
-    d2 = dist[rows, order_a[:, 1]] if dist.shape[1] > 1 else np.full(len(xa), np.inf)
-    best_b = np.argmin(dist, axis=0)
-    ok = np.isfinite(d1) & (d1 < config.match_ratio * d2) & (best_b[best_a] == rows)
-    return np.stack([rows[ok], best_a[ok]], axis=1)
+    best_a = np.zeros(len(xa), np.int64)
+    d1 = np.full(len(xa), np.inf, np.float32)
+    d2 = np.full(len(xa), np.inf, np.float32)
+    col_best = np.full(len(xb), np.inf, np.float32)
+    col_arg = np.zeros(len(xb), np.int64)
+    for start in range(0, len(xa), MATCH_CHUNK):  # [chunk, Nb] float32 blocks: bounded memory for 8k x 8k features
+        rows = slice(start, min(start + MATCH_CHUNK, len(xa)))
+        dist = np.sqrt(np.clip(2.0 - 2.0 * (da[rows] @ db.T), 0.0, None)).astype(np.float32)
+        dist[_epipolar_distance(F, xa[rows], xb) > config.epipolar_px] = np.inf
+        two = np.argpartition(dist, 1, axis=1)[:, :2] if dist.shape[1] > 1 else np.zeros((len(dist), 1), np.int64)
+        pair = np.take_along_axis(dist, two, axis=1)
+        first = np.argmin(pair, axis=1)
+        best_a[rows] = two[np.arange(len(two)), first]
+        d1[rows] = pair[np.arange(len(pair)), first]
+        if pair.shape[1] > 1:
+            d2[rows] = pair[np.arange(len(pair)), 1 - first]
+        chunk_arg = np.argmin(dist, axis=0)
+        chunk_min = dist[chunk_arg, np.arange(dist.shape[1])]
+        better = chunk_min < col_best
+        col_best[better], col_arg[better] = chunk_min[better], chunk_arg[better] + start
+    idx = np.arange(len(xa))
+    ok = (d1 <= config.max_descriptor_distance) & (d1 < config.match_ratio * d2) & (col_arg[best_a] == idx)
+    return np.stack([idx[ok], best_a[ok]], axis=1)
 
 
-def _tracks(num_views: int, feats, matches: Dict[Tuple[int, int], np.ndarray]) -> List[List[Tuple[int, int]]]:
+def _tracks(feats, matches: Dict[Tuple[int, int], np.ndarray]) -> List[List[Tuple[int, int]]]:
     """Tracks [(view, keypoint), ...] from the pairwise matches: two tracks are joined only when they share no view
     (as COLMAP's track builder does), so a wrong match splits a track instead of spoiling it."""
     offsets = np.cumsum([0] + [len(f[0]) for f in feats])
@@ -277,7 +306,7 @@ def _sparse(views: List[_View], config: TriangulationConfig) -> Tuple[np.ndarray
             matches[(a, b)] = _guided_matches(feats[a], feats[b], _fundamental(views[a], views[b]), config)
     CONSOLE.log("init=triangulated: pose-guided matches per pair "
                 + ", ".join(f"{a}-{b}: {len(m)}" for (a, b), m in matches.items()))
-    tracks = _tracks(len(views), feats, matches)
+    tracks = _tracks(feats, matches)
     cameras = [pycolmap.Camera(model="PINHOLE", width=v.image.shape[1], height=v.image.shape[0],
                                params=[v.K[0, 0], v.K[1, 1], v.K[0, 2], v.K[1, 2]]) for v in views]
     poses = [pycolmap.Rigid3d(v.cam_from_world) for v in views]
@@ -418,11 +447,12 @@ def _stereo(views: List[_View], config: TriangulationConfig) -> Tuple[np.ndarray
 def _cache_key(views: SplitViews, config: TriangulationConfig) -> str:
     settings = {k: v for k, v in dataclasses.asdict(config).items() if k != "cache_dir"}
     parts = [f"v{CACHE_VERSION}", json.dumps(settings, sort_keys=True, default=str)]
-    for i, path in enumerate(views.read_filenames):
+    parts.append(f"background {None if views.alpha_color is None else views.alpha_color.tolist()}")
+    for path in views.read_filenames:
         st = Path(path).stat()
         parts.append(f"{Path(path).resolve()}:{st.st_size}:{st.st_mtime_ns}")
     cams = views.cameras
-    for name in ("camera_to_worlds", "fx", "fy", "cx", "cy", "width", "height"):
+    for name in ("camera_to_worlds", "fx", "fy", "cx", "cy", "width", "height", "camera_type"):
         parts.append(np.round(getattr(cams, name).detach().cpu().double().numpy(), 6).tobytes().hex())
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 

@@ -7,11 +7,7 @@ from __future__ import annotations
 
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
-from .schema import INIT_VARIANTS, init_variant
-
-def is_init_record(record: Mapping[str, Any]) -> bool:
-    return init_variant(record["method"]) is not None
-
+from .schema import INIT_LABEL, INIT_SEPARATOR, INIT_VARIANTS, init_variant, teacher_row, TEACHER
 
 def family(method: str) -> str:
     """The method a row is a variant of (``dualdiff3d-plain-init-random`` -> ``dualdiff3d-plain``)."""
@@ -22,7 +18,7 @@ def family(method: str) -> str:
 def init_of(record: Mapping[str, Any]) -> str:
     """How the record's run was initialised: the triangulation method it recorded, else random."""
     info = record.get("initialisation")
-    return info.get("method", "triangulated") if isinstance(info, dict) else "random"
+    return str(info.get("method")) if isinstance(info, dict) else "random"
 
 
 def normalised(record: Mapping[str, Any]) -> Dict[str, Any]:
@@ -31,12 +27,14 @@ def normalised(record: Mapping[str, Any]) -> Dict[str, Any]:
     ``-init-<variant>`` row (``dualdiff3d-plain`` from stereo points -> ``dualdiff3d-plain-init-stereo``)."""
     out = dict(record)
     init = init_of(record)
+    if record["method"] == TEACHER or teacher_row(record["method"]) is not None or init not in INIT_VARIANTS:
+        return out  # the teacher study states its init in its own section; an init we cannot name stays as it ran
     base = family(record["method"])
-    name = base if init == "random" else f"{base}-init-{init}"
+    name = base if init == "random" else f"{base}{INIT_SEPARATOR}{init}"
     if name != record["method"]:
         out["method"] = name
-        label = str(record.get("label", base)).split(", init ")[0]
-        out["label"] = label if init == "random" else f"{label}, init {init}"
+        label = str(record.get("label", base)).split(INIT_LABEL)[0]
+        out["label"] = label if init == "random" else f"{label}{INIT_LABEL}{init}"
     return out
 
 

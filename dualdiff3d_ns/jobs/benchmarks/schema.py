@@ -54,6 +54,8 @@ METHODS: Dict[str, BenchmarkMethod] = {
     ),
     "splatfacto": BenchmarkMethod("splatfacto", "splatfacto", {"pipeline.model.random_init": True}),
 }
+"""Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
+
 INIT = "pipeline.model.init"
 """The model's initialisation field (random | triangulated | dataparser)."""
 TRIANGULATION = "pipeline.model.triangulation"
@@ -65,6 +67,8 @@ INIT_VARIANTS = {
 }
 """Suffixes -init-<variant> of a method name: the same method from another initialisation (issue 22)."""
 INIT_SEPARATOR = "-init-"
+INIT_LABEL = ", init "
+"""Label suffix of a -init- row (``3DGS, init stereo``)."""
 
 
 def init_variant(name: str) -> "Tuple[str, str] | None":
@@ -75,7 +79,6 @@ def init_variant(name: str) -> "Tuple[str, str] | None":
     if variant not in INIT_VARIANTS:
         raise BenchmarkError(f"method {name!r}: init variant {variant!r} is not one of {sorted(INIT_VARIANTS)}")
     return method, variant
-"""Methods by benchmark name. Any other name is looked up as a preset (e.g. the shipped ablation presets)."""
 
 # ------------------------------------------------------------------------------------------- the teacher instrument
 TEACHER = "teacher"

@@ -60,6 +60,7 @@ from .schema import (
     ABLATION_VIEWS,
     BASE_OF,
     INIT,
+    INIT_LABEL,
     INIT_VARIANTS,
     IMAGE_KEYS,
     TRIANGULATION,
@@ -105,7 +106,7 @@ def resolve_method(name: str) -> BenchmarkMethod:
     if found is not None:  # <method>-init-<variant>: the same method from another initialisation
         inner_name, variant = found
         inner = resolve_method(inner_name)
-        return BenchmarkMethod(inner.base, f"{inner.label}, init {variant}", {**inner.overrides, **INIT_VARIANTS[variant]})
+        return BenchmarkMethod(inner.base, f"{inner.label}{INIT_LABEL}{variant}", {**inner.overrides, **INIT_VARIANTS[variant]})
     if find_preset(name) is not None:
         return BenchmarkMethod(name, name)
     return BenchmarkMethod(name, name)  # a registered method (splatfacto, ...): checked when its config is built
