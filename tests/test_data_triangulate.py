@@ -243,3 +243,17 @@ def test_the_paper_random_init_preset_is_dualdiff3d_from_random_points():
     assert build_trainer_config("dualdiff3d-plain").pipeline.model.triangulation.method == "stereo"
     preset = load_preset("paper-random-init")
     assert preset.method_name == "dualdiff3d" and preset.pipeline.model.init == "random"
+
+
+def test_distorted_or_fisheye_cameras_are_one_line_naming_the_image(tmp_path):
+    views = plane_views(tmp_path / "views")
+    distorted = SplitViews(image_filenames=views.image_filenames, cameras=Cameras(
+        camera_to_worlds=views.cameras.camera_to_worlds, fx=FOCAL, fy=FOCAL, cx=SIZE[0] / 2, cy=SIZE[1] / 2,
+        width=SIZE[0], height=SIZE[1], distortion_params=torch.tensor([0.1, 0, 0, 0, 0, 0]).expand(3, 6)))
+    with pytest.raises(ValueError, match=r"view_0\.png has lens distortion; triangulation needs undistorted"):
+        triangulate_views(distorted, TriangulationConfig(cache_dir=tmp_path / "cache"))
+    fisheye = SplitViews(image_filenames=views.image_filenames, cameras=Cameras(
+        camera_to_worlds=views.cameras.camera_to_worlds, fx=FOCAL, fy=FOCAL, cx=SIZE[0] / 2, cy=SIZE[1] / 2,
+        width=SIZE[0], height=SIZE[1], camera_type=CameraType.FISHEYE))
+    with pytest.raises(ValueError, match=r"view_0\.png has a fisheye camera"):
+        triangulate_views(fisheye, TriangulationConfig(cache_dir=tmp_path / "cache"))

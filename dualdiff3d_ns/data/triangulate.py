@@ -166,12 +166,13 @@ def _read_views(views: SplitViews, config: TriangulationConfig) -> List[_View]:
     cams = views.cameras
     distortion = getattr(cams, "distortion_params", None)
     for i, path in enumerate(views.read_filenames):
-        if int(cams.camera_type[i]) != CameraType.PERSPECTIVE.value or (
-                distortion is not None and bool(torch.any(distortion[i] != 0))):
+        kind = CameraType(int(cams.camera_type[i]))
+        distorted = distortion is not None and bool(torch.any(distortion[i] != 0))
+        if kind != CameraType.PERSPECTIVE or distorted:
+            what = "lens distortion" if kind == CameraType.PERSPECTIVE else f"a {kind.name.lower()} camera"
             raise TriangulationError(
-                f"init=triangulated: {Path(path).name} has a {CameraType(int(cams.camera_type[i])).name.lower()} "
-                "camera or lens distortion; triangulation needs undistorted pinhole images (undistort them, or use "
-                "--pipeline.model.init random)")
+                f"init=triangulated: {Path(path).name} has {what}; triangulation needs undistorted pinhole images "
+                "(undistort them, or use --pipeline.model.init random)")
         try:
             with Image.open(path) as img:
                 img.load()
