@@ -168,7 +168,7 @@ def test_cpu_and_gpu_figures_get_their_own_sections_and_rows_name_their_validati
 
 
 def test_a_run_is_named_by_how_it_was_initialised():
-    """Whatever the default init was when a run ran, the report's names say it: a bare method is random points."""
+    """Runs that differ only in their init are told apart by name: the random one bare, the others -init-<x>."""
     from dualdiff3d_ns.jobs.benchmarks.init_report import init_table, normalised
 
     def rec(method, init, psnr, lpips, label="3DGS"):
@@ -179,8 +179,9 @@ def test_a_run_is_named_by_how_it_was_initialised():
 
     new_default = rec("dualdiff3d-plain", "stereo", 24.0, 0.10)  # after the default became triangulated
     paper = rec("dualdiff3d-plain-init-random", None, 17.0, 0.35, label="3DGS, init random")
-    assert normalised(new_default)["method"] == "dualdiff3d-plain-init-stereo"
-    assert normalised(new_default)["label"] == "3DGS, init stereo"
-    assert normalised(paper)["method"] == "dualdiff3d-plain" and normalised(paper)["label"] == "3DGS"
-    table = init_table([normalised(new_default), normalised(paper)])
+    assert normalised([new_default])[0]["method"] == "dualdiff3d-plain"  # alone: a run keeps its name
+    named, random_run = normalised([new_default, paper])  # beside a random twin: the names say the init
+    assert named["method"] == "dualdiff3d-plain-init-stereo" and named["label"] == "3DGS, init stereo"
+    assert random_run["method"] == "dualdiff3d-plain" and random_run["label"] == "3DGS"
+    table = init_table([named, random_run])
     assert "| fern | 3 | dualdiff3d-plain | 0 | stereo | 9 + 1 (of 9) | 1.0 | 24.00 | 0.500 | 0.100 | +7.00 | -0.250 |" in table

@@ -21,20 +21,27 @@ def init_of(record: Mapping[str, Any]) -> str:
     return str(info.get("method")) if isinstance(info, dict) else "random"
 
 
-def normalised(record: Mapping[str, Any]) -> Dict[str, Any]:
-    """The record under a name that says its initialisation, whatever the default was when it ran: a bare method
-    name means random points (as in every table before triangulated became the default), any other init is a
-    ``-init-<variant>`` row (``dualdiff3d-plain`` from stereo points -> ``dualdiff3d-plain-init-stereo``)."""
-    out = dict(record)
-    init = init_of(record)
-    if record["method"] == TEACHER or teacher_row(record["method"]) is not None or init not in INIT_VARIANTS:
-        return out  # the teacher study states its init in its own section; an init we cannot name stays as it ran
-    base = family(record["method"])
-    name = base if init == "random" else f"{base}{INIT_SEPARATOR}{init}"
-    if name != record["method"]:
-        out["method"] = name
-        label = str(record.get("label", base)).split(INIT_LABEL)[0]
-        out["label"] = label if init == "random" else f"{label}{INIT_LABEL}{init}"
+def normalised(records: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]]:
+    """The records, each under a name that tells it apart from a run of the same method, scene, views, seed and
+    schedule that started from other points: within such a group the random run has the bare name (what a bare name
+    meant in every table before triangulated became the default) and the others are ``-init-<variant>`` rows. A
+    run with no such twin keeps its name (a bare name is the run's default, whatever that was), and so do the
+    teacher study's runs (its section states their init) and an init without a variant name (dataparser)."""
+    groups: Dict[Tuple, set] = {}
+    for r in records:
+        groups.setdefault(_key(r), set()).add(init_of(r))
+    out = []
+    for record in records:
+        r = dict(record)
+        init = init_of(r)
+        exempt = r["method"] == TEACHER or teacher_row(r["method"]) is not None or init not in INIT_VARIANTS
+        if not exempt and len(groups[_key(r)]) > 1:
+            base = family(r["method"])
+            name = base if init == "random" else f"{base}{INIT_SEPARATOR}{init}"
+            if name != r["method"]:
+                label = str(r.get("label", base)).split(INIT_LABEL)[0]
+                r["method"], r["label"] = name, label if init == "random" else f"{label}{INIT_LABEL}{init}"
+        out.append(r)
     return out
 
 

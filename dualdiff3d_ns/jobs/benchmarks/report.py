@@ -101,7 +101,7 @@ def load_inputs(paths: Sequence[Path]) -> Inputs:
 def latest_ok(records: Iterable[Mapping[str, Any]]) -> List[Dict[str, Any]]:
     """One record per (scene, views, method, seed): the last finished one (later files and lines win)."""
     chosen: Dict[Tuple, Dict[str, Any]] = {}
-    for r in map(normalised, records):  # a method name says its initialisation (init_report.normalised)
+    for r in normalised(list(records)):  # runs that differ only in their init get names that say so
         if r["status"] == "ok":
             chosen[(machine_kind(r), r.get("scale", "paper"), r["scene"], r["views"], r["method"], r["seed"])] = dict(r)
     return list(chosen.values())
