@@ -80,7 +80,7 @@ def test_train_writes_config_checkpoint_and_split(trained):
     assert not set(split["train"]) & set(split["test"]) and not set(split["val"]) & set(split["test"])
     # The default initialisation read the six training images and nothing else, and says so beside the split.
     init = split["initialisation"]
-    assert sorted(Path(p).name for p in init["images"]) == sorted(split["image_filenames"]["train"])
+    assert sorted(Path(p).name for p in init["images"]) == sorted(Path(n).name for n in split["image_filenames"]["train"])
     assert init["method"] == "stereo" and init["used_points"] > 0
 
 
