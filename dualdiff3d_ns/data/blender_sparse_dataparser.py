@@ -17,14 +17,20 @@ from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.dataparsers.blender_dataparser import Blender, BlenderDataParserConfig
 
+from dualdiff3d_ns.data.camera_checks import (
+    check_camera_centres,
+    check_image_sizes_match,
+    check_intrinsics,
+    check_rotations,
+)
 from dualdiff3d_ns.data.sparse_split import (
+    shown_path,
     SPLITS,
     DataError,
     SparseDataparserOutputs,
     SparseSplitConfig,
     camera_extent,
     check_images_readable,
-    check_rotations,
     log_split,
     refuse_rgb_copies,
     select_views,
@@ -103,13 +109,18 @@ class BlenderSparse(Blender):
             camera_type=CameraType.PERSPECTIVE,
         )
         image_filenames = [f for p in parts for f in p.image_filenames]
-        check_rotations(cameras.camera_to_worlds, [f.name for f in image_filenames], "transforms_*.json")
+        names = [str(shown_path(f, data)) for f in image_filenames]
+        check_rotations(cameras.camera_to_worlds, names, "transforms_*.json")
+        check_camera_centres(cameras.camera_to_worlds, names, "transforms_*.json")
+        check_intrinsics(cameras, names, "transforms_*.json")
         indices = sparse_split_indices(len(image_filenames), self.config.split)
         # Only the images some split uses are opened here; nerfstudio reads just the first of each file.
         used = sorted({i for s in SPLITS for i in indices[s]})
         used_paths = [image_filenames[i] for i in used]
         infos = check_images_readable(used_paths, root=data, allow_alpha=True, source="blender-sparse")
         refuse_rgb_copies(infos, used_paths, data, "blender-sparse")
+        check_image_sizes_match(cameras[torch.tensor(used)], [shown_path(p, data) for p in used_paths],
+                                [info.size for info in infos], "transforms_*.json")
 
         self._pool = DataparserOutputs(
             image_filenames=image_filenames,

@@ -27,6 +27,7 @@ from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserCo
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from dualdiff3d_ns.data.camera_checks import check_camera_centres, check_numbered_order, check_rotations
 from dualdiff3d_ns.data.sparse_split import (
     SPLITS,
     DataError,
@@ -35,7 +36,6 @@ from dualdiff3d_ns.data.sparse_split import (
     camera_extent,
     check_image_sizes,
     check_images_readable,
-    check_rotations,
     fit_world_to_views,
     world_fit_indices,
     log_split,
@@ -164,6 +164,7 @@ class LLFF(DataParser):
         )
         if not names:
             raise DataError(f"{image_dir.name}/: no images ({'/'.join(IMAGE_SUFFIXES)}) in {data}")
+        check_numbered_order(names, image_dir.name, POSES_FILE)
         poses_bounds = _load_poses_bounds(poses_path, len(names), image_dir.name)
 
         # One full decode of every image (mode, bit depth, alpha); LLFF photos have no background for alpha.
@@ -179,7 +180,9 @@ class LLFF(DataParser):
         indices = sparse_split_indices(len(names), self.config.split)
 
         c2w = llff_to_opengl(poses_bounds[:, :15].reshape(-1, 3, 5)[:, :, :4])
-        check_rotations(torch.from_numpy(c2w), [f"{image_dir.name}/{n}" for n in names], POSES_FILE)
+        shown = [f"{image_dir.name}/{n}" for n in names]
+        check_rotations(torch.from_numpy(c2w), shown, POSES_FILE)
+        check_camera_centres(torch.from_numpy(c2w), shown, POSES_FILE)
 
         # Only now that the whole scene is known to be usable: make the missing images_{d}/ from images/, or an RGB
         # copy of a folder holding images nerfstudio would misread (palette, 1-bit, LA, CMYK).

@@ -15,10 +15,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Type
 
+import torch
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, NerfstudioDataParserConfig
 
+from dualdiff3d_ns.data.camera_checks import (
+    check_camera_centres,
+    check_image_sizes_match,
+    check_intrinsics,
+    check_rotations,
+)
 from dualdiff3d_ns.data.sparse_split import (
+    shown_path,
     SPLITS,
     DataError,
     SparseDataparserOutputs,
@@ -26,7 +34,6 @@ from dualdiff3d_ns.data.sparse_split import (
     apply_world_fit,
     camera_extent,
     check_images_readable,
-    check_rotations,
     compose_world_fit,
     fit_world_to_views,
     world_fit_indices,
@@ -110,7 +117,10 @@ class NerfstudioSparse(Nerfstudio):
         except (OSError, KeyError, ValueError, TypeError, AssertionError) as err:
             raise DataError(f"{path.name}: {type(err).__name__}: {err}") from None
         self.downscale_factor = parser.downscale_factor
-        check_rotations(full.cameras.camera_to_worlds, [Path(f).name for f in full.image_filenames], path.name)
+        names = [Path(f).name for f in full.image_filenames]
+        check_rotations(full.cameras.camera_to_worlds, names, path.name)
+        check_camera_centres(full.cameras.camera_to_worlds, names, path.name)
+        check_intrinsics(full.cameras, names, path.name)
 
         indices = sparse_split_indices(len(full.image_filenames), self.config.split)
         used = sorted({i for s in SPLITS for i in indices[s]})
@@ -118,6 +128,8 @@ class NerfstudioSparse(Nerfstudio):
         # RGBA captures (masked objects) are nerfstudio-data's own case: splatfacto composites them on its background.
         infos = check_images_readable(used_paths, root=path.parent, allow_alpha=True, source="nerfstudio-sparse")
         refuse_rgb_copies(infos, used_paths, path.parent, "nerfstudio-sparse")
+        check_image_sizes_match(full.cameras[torch.tensor(used)], [shown_path(p, path.parent) for p in used_paths],
+                                [info.size for info in infos], path.name)
 
         poses, transform, scale = fit_world_to_views(
             full.cameras.camera_to_worlds,

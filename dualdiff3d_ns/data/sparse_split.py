@@ -38,9 +38,9 @@ __all__ = [
     "compose_world_fit",
     "camera_extent",
     "check_images_readable",
+    "shown_path",
     "check_image_sizes",
     "refuse_rgb_copies",
-    "check_rotations",
     "ImageInfo",
     "log_split",
     "val_is_held_out",
@@ -325,8 +325,6 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 DIRECT_MODES = ("RGB", "RGBA", "L")
 """8-bit modes nerfstudio's loader (np.array of the PIL image) reads right. Any other (palette indices, 1-bit, LA,
 CMYK, ...) it would misread; they are usable once converted to RGB (llff-data keeps such a copy in its cache)."""
-ROTATION_TOLERANCE = 1e-2
-"""Largest |R^T R - I| entry and |det R - 1| a camera rotation may have (float32 poses are ~1e-6 off)."""
 
 
 @dataclass
@@ -339,6 +337,12 @@ class ImageInfo:
     """PIL mode of the file ("RGB", "L", "P", ...)."""
     needs_rgb_copy: bool = False
     """True for modes not in DIRECT_MODES (after the alpha check): nerfstudio can read it only as an RGB copy."""
+
+
+def shown_path(path: Path, root: Optional[Path]) -> Path:
+    """`path` as a message names it: relative to `root` when inside it."""
+    path = Path(path)
+    return path.relative_to(root) if root is not None and path.is_relative_to(root) else path
 
 
 def _png_bit_depth(path: Path) -> Optional[int]:
@@ -369,7 +373,7 @@ def check_images_readable(
     infos = []
     gray = []
     for path in paths:
-        shown = path.relative_to(root) if root is not None and path.is_relative_to(root) else path
+        shown = shown_path(path, root)
         if not path.is_file():
             raise DataError(f"{shown}: image file not found")
         try:
@@ -405,7 +409,7 @@ def refuse_rgb_copies(infos: Sequence[ImageInfo], paths: Sequence[Path], root: O
     """For dataparsers that read the files in place: DataError naming the first image that would need an RGB copy."""
     for info, path in zip(infos, paths):
         if info.needs_rgb_copy:
-            shown = path.relative_to(root) if root is not None and path.is_relative_to(root) else path
+            shown = shown_path(path, root)
             raise DataError(
                 f"{shown}: {info.mode} image; {source} reads 8-bit RGB, RGBA or grayscale files as they are: "
                 "save it as 8-bit RGB"
@@ -426,26 +430,3 @@ def check_image_sizes(names: Sequence[str], sizes: Sequence[Tuple[int, int]], fo
                 f"{counts[common]} of the {len(sizes)} images: resize or remove it"
             )
     return common
-
-
-def check_rotations(camera_to_worlds: Tensor, names: Sequence[str], source: str) -> None:
-    """Every camera's rotation [N, 3, :3] is a rotation: finite, orthonormal and det = +1 within
-    ROTATION_TOLERANCE; DataError naming the first bad image index (and file) otherwise."""
-    rotations = torch.as_tensor(camera_to_worlds)[:, :3, :3].double()
-    eye = torch.eye(3, dtype=torch.float64)
-    for i, rotation in enumerate(rotations):
-        problem = None
-        if not torch.isfinite(rotation).all():
-            problem = "non-finite values"
-        else:
-            off = float((rotation.T @ rotation - eye).abs().max())
-            det = float(torch.linalg.det(rotation))
-            if off > ROTATION_TOLERANCE:
-                problem = f"not orthonormal (|R^T R - I| up to {off:.3g})"
-            elif abs(det - 1.0) > ROTATION_TOLERANCE:
-                problem = f"a reflection, not a rotation (det = {det:.3g})"
-        if problem is not None:
-            raise DataError(
-                f"{source}: the pose of image {i} ({names[i]}) has an invalid rotation: {problem}; "
-                "re-run the pose estimation (e.g. COLMAP) or drop the image"
-            )
