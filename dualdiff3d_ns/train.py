@@ -13,9 +13,11 @@ from typing import List, Optional
 
 import tyro
 
+from dualdiff3d_ns.checkpoints import read_run_config
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.method_configs import load_preset
 from dualdiff3d_ns.presets import list_presets
+from dualdiff3d_ns.trainer import TrainingInterrupted
 
 PROG = "dualdiff3d-train"
 
@@ -35,11 +37,15 @@ def main(argv: Optional[List[str]] = None) -> int:
             args=argv[1:],
             prog=f"dualdiff3d-train {argv[0]}",
         )
+        if config.load_config is not None:
+            read_run_config(config.load_config)  # nerfstudio would print yaml's traceback
         from nerfstudio.scripts.train import main as ns_train_main
 
         ns_train_main(config)  # errors of ours inside the Trainer end the process there, with the same one line
     except DualDiff3DError as err:
         return report_error(err, PROG)
+    except KeyboardInterrupt:  # before the Trainer exists (it handles its own): nothing was written
+        return report_error(TrainingInterrupted("SIGINT before set-up: stopped, nothing written"), PROG)
     return 0
 
 

@@ -4,14 +4,18 @@ two differences at the edges of a run and none in training itself:
 - an error of ours (`DualDiff3DError`) in set-up or training ends the run with ONE line on stderr,
   ``ns-train: error: <message>``, and exit status 2; ``DUALDIFF3D_DEBUG=1`` shows the traceback instead.
   nerfstudio's own errors and bugs keep their tracebacks.
-- a run started in an existing run folder (same experiment name, method and ``--timestamp``) does not overwrite
-  that folder's config.yml before its set-up (data read, model built) succeeded: nerfstudio's ``train.main`` saves
-  the config before anything is read, so a start that fails would leave a good run's checkpoints beside a config
-  that no longer describes them.
-- SIGTERM or Ctrl-C (SIGINT) during training: the iteration in progress finishes, a checkpoint of the last
-  finished iteration is written, and the run ends with one line naming it and the --load-dir to resume with (a
-  second Ctrl-C stops at once, as before). A refinement round skipped for running out of memory or a non-finite
-  refinement (RROLoop.checkpoint_request) also gets a checkpoint of its iteration; training goes on.
+- a start that fails - anywhere in set-up or in the first iteration, for any reason, a stop signal included -
+  leaves the run folder as it found it (`run_folder.RunFolderGuard`): an earlier run's files byte for byte, a new
+  folder not at all. config.yml is written once set-up succeeded (nerfstudio's ``train.main`` saves it before
+  anything is read).
+- checks that could only fail in the first iteration run in set-up: the rasterizer backend must be able to run on
+  the training device.
+- SIGTERM or Ctrl-C (SIGINT) during set-up: the start is undone (above) and the run ends with one line and exit
+  status 2 (nerfstudio would print a traceback and exit 0). During training: the iteration in progress finishes, a
+  checkpoint of the last finished iteration is written, and the run ends with one line naming it and the --load-dir
+  to resume with, exit status 2; a second Ctrl-C stops at once, also with exit status 2. A stop during the final
+  guard keeps the RRO result, saves it and exits 2 as well. A refinement round skipped for running out of memory or
+  a non-finite refinement (RROLoop.checkpoint_request) also gets a checkpoint of its iteration; training goes on.
 - ``--load-dir`` / ``--load-checkpoint``: a missing, unreadable or foreign checkpoint is one line naming the file
   (nerfstudio asserts, or fails deep inside torch.load / load_state_dict with a traceback).
 - checkpoints are written atomically (a process killed while saving leaves the previous checkpoint, never a
@@ -42,8 +46,10 @@ from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
-from dualdiff3d_ns.errors import DualDiff3DError, first_line, one_line_errors
+from dualdiff3d_ns.errors import DualDiff3DError, first_line, one_line_errors, report_error
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
+from dualdiff3d_ns.rasterize import select_backend
+from dualdiff3d_ns.run_folder import RunFolderGuard
 from dualdiff3d_ns.rro.datamanager import RRODatamanager
 
 CONFIG_FILE = "config.yml"
@@ -56,6 +62,10 @@ scene as the plain phase left it, with its optimizer state: the checkpoint about
 
 class TrainingInterrupted(DualDiff3DError):
     """SIGTERM / SIGINT stopped training; the message names the checkpoint written and how to resume."""
+
+
+class _StartSignal(KeyboardInterrupt):
+    """SIGTERM during set-up, raised like Ctrl-C's KeyboardInterrupt (past every `except Exception`)."""
 
 
 def resume_state(datamanager: Any) -> Dict[str, Any]:
@@ -120,11 +130,12 @@ class DualDiff3DTrainerConfig(TrainerConfig):
     """target class to instantiate"""
 
     def save_config(self, keep_existing: bool = True) -> None:
-        """Save config.yml in the run folder (nerfstudio's `train.main` calls this before the data is read); an
-        existing config.yml is left as it is until `DualDiff3DTrainer.setup` succeeded (`keep_existing=False`)."""
+        """Save config.yml in the run folder. nerfstudio's `train.main` calls this before the data is read: then
+        (`keep_existing`) nothing is written; `DualDiff3DTrainer.setup` writes it once set-up succeeded."""
         path = self.get_base_dir() / CONFIG_FILE
-        if keep_existing and path.is_file():
-            CONSOLE.log(f"{path} exists (an earlier run): it is replaced only once this run's set-up succeeded")
+        if keep_existing:
+            if path.is_file():
+                CONSOLE.log(f"{path} exists (an earlier run): it is replaced only once this run's set-up succeeded")
             return
         super().save_config()
 
@@ -134,16 +145,64 @@ class DualDiff3DTrainer(Trainer):
 
     config: DualDiff3DTrainerConfig
 
+    def __init__(self, config: TrainerConfig, local_rank: int = 0, world_size: int = 1) -> None:
+        # From here on a stop signal is ours: nerfstudio's launch() would swallow Ctrl-C's KeyboardInterrupt (exit 0).
+        self._signal_handlers: Dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            self._signal_handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, self._on_start_signal),
+                                     signal.SIGINT: signal.signal(signal.SIGINT, self._on_start_signal)}
+        super().__init__(config, local_rank=local_rank, world_size=world_size)
+
     def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
         # The state the plain twin starts from (rro.final_guard_plain_twin); a resumed run reads it from its checkpoint.
         self._twin_fork: Optional[Dict[str, Any]] = None
-        with one_line_errors():
-            super().setup(test_mode=test_mode)
+        # Until the first iteration finished, a failing start undoes its writes to the run folder.
+        self._start_guard: Optional[RunFolderGuard] = (RunFolderGuard.take(self.base_dir) if comms.is_main_process()
+                                                       else None)
+        try:
+            with one_line_errors():
+                super().setup(test_mode=test_mode)
+                # Fails in the first iteration otherwise, after nerfstudio wrote into the run folder.
+                select_backend(self.pipeline.model.config.rasterizer_backend, torch.device(self.device).type)
+            self._setup_callbacks()
+        except KeyboardInterrupt as stop:
+            self._undo_start()
+            self._restore_signal_handlers()
+            name = stop.args[0] if isinstance(stop, _StartSignal) else "SIGINT"
+            raise SystemExit(report_error(TrainingInterrupted(
+                f"{name} during set-up: stopped before the first iteration; the run folder is as it was"))) from None
+        except BaseException:
+            self._undo_start()
+            self._restore_signal_handlers()
+            raise
+
+    def _restore_signal_handlers(self) -> None:
+        for sig, handler in getattr(self, "_signal_handlers", {}).items():
+            signal.signal(sig, handler)
+        self._signal_handlers = {}
+
+    def _on_start_signal(self, signum, frame) -> None:
+        raise _StartSignal(signal.Signals(signum).name)
+
+    def _undo_start(self) -> None:
+        """A failing start: put the run folder back as it was (RunFolderGuard)."""
+        guard, self._start_guard = self._start_guard, None
+        if guard is not None:
+            undone = guard.restore()
+            if undone:
+                CONSOLE.log(f"failed start undone: {undone}")
+
+    def _commit_start(self, step: int) -> None:
+        """Last AFTER_TRAIN_ITERATION callback: the first iteration finished, the run folder is this run's now."""
+        self._start_guard = None
+
+    def _setup_callbacks(self) -> None:
         self._record_initialisation()
         self.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                                   self._stop_if_signalled))
         # Before the RRO callback of the same step: the state the plain twin starts from (rro.final_guard_plain_twin).
         self.callbacks.insert(1, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], self._fork_plain_twin))
+        self.callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._commit_start))
         if comms.is_main_process() and isinstance(self.config, DualDiff3DTrainerConfig):
             self.config.save_config(keep_existing=False)
 
@@ -158,16 +217,24 @@ class DualDiff3DTrainer(Trainer):
 
     def train(self) -> None:
         self._stop_signal = None
-        handlers = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
-                handlers[sig] = signal.signal(sig, self._on_stop_signal)
+                signal.signal(sig, self._on_stop_signal)
         try:
             with one_line_errors():
-                super().train()
+                try:
+                    super().train()
+                except KeyboardInterrupt:  # a second Ctrl-C (nerfstudio's launch would exit 0 on it)
+                    raise TrainingInterrupted(f"second SIGINT at step {self.step}: stopped at once; the last "
+                                              f"checkpoint in {self.checkpoint_dir} (if any) is the run") from None
+                if self._stop_signal is not None:  # stopped during the final guard: its result was saved
+                    raise TrainingInterrupted(f"{self._stop_signal} after the last step: saved "
+                                              f"{self.checkpoint_dir / f'step-{self.step:09d}.ckpt'}")
+        except BaseException:
+            self._undo_start()  # nothing to undo once the first iteration finished
+            raise
         finally:
-            for sig, handler in handlers.items():
-                signal.signal(sig, handler)
+            self._restore_signal_handlers()
 
     def _on_stop_signal(self, signum, frame) -> None:
         if self._stop_signal is not None and signum == signal.SIGINT:

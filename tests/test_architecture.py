@@ -21,7 +21,7 @@ ROOMS: List[Tuple[str, Tuple[str, ...]]] = [
     ("refiner", ("refiner",)),
     ("model", ("model", "viewer_camera")),
     ("rro", ("rro",)),
-    ("methods", ("method_configs", "train", "trainer", "__init__")),
+    ("methods", ("method_configs", "train", "trainer", "run_folder", "__init__")),
     ("jobs", ("jobs",)),
 ]
 # What each room may import (besides itself). The refiner knows nothing of 3DGS, nerfstudio training or the loop;

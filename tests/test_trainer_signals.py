@@ -57,3 +57,53 @@ def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(s
                                                   *FLAGS, *DATA], timeout=600, cwd=tmp_path)
     final = sorted(path.parent.glob("step-*.ckpt"))[-1]
     assert final.name == f"step-{saved + 3:09d}.ckpt"
+
+
+def _start(cmd, log: Path, cwd: Path) -> subprocess.Popen:
+    stdout = open(log, "w")
+    return subprocess.Popen(cmd, cwd=cwd, stdout=stdout, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "DUALDIFF3D_DEBUG": ""})
+
+
+def _wait_for(proc: subprocess.Popen, log: Path, ready, timeout: float = 600) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if ready(log.read_text(errors="replace")):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"never ready (exit {proc.poll()}):\n{log.read_text()[-3000:]}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stop_signal_during_set_up_exits_2_and_leaves_no_run_folder(sample_scene, lpips_weights_dir, tmp_path, sig):
+    out = tmp_path / "outputs"
+    cmd = [str(BIN / "ns-train"), "dualdiff3d-plain", "--data", str(sample_scene), "--output-dir", str(out),
+           "--max-num-iterations", "50", *FLAGS, *DATA]  # init=triangulated: seconds of set-up after the split
+    log = tmp_path / "train.log"
+    proc = _start(cmd, log, tmp_path)
+    _wait_for(proc, log, lambda text: "train: images" in text)  # the dataparser ran: set-up is under way
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=300)
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
+    assert lines[-1].startswith(f"ns-train: error: {sig.name} during set-up: stopped before the first iteration")
+    assert not out.exists(), sorted(out.rglob("*"))
+    assert not PROGRESS.search(log.read_text(errors="replace"))
+
+
+def test_a_second_sigint_during_training_stops_at_once_with_exit_status_2(sample_scene, lpips_weights_dir,
+                                                                         tmp_path):
+    cmd = [str(BIN / "ns-train"), "dualdiff3d-plain", "--data", str(sample_scene), "--output-dir",
+           str(tmp_path / "outputs"), "--max-num-iterations", "5000", *FLAGS, "--pipeline.model.init", "random", *DATA]
+    log = tmp_path / "train.log"
+    proc = _start(cmd, log, tmp_path)
+    _wait_for(proc, log, lambda text: any(int(s) >= 3 for s in PROGRESS.findall(text)))
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=300)
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    # nerfstudio's launch() swallows KeyboardInterrupt and exits 0; here either signal ends the run with status 2.
+    assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
+    assert re.match(r"ns-train: error: (second SIGINT at step \d+: stopped at once|SIGINT at step \d+: saved)",
+                    lines[-1]), lines[-1]
