@@ -1,6 +1,6 @@
-"""nerfstudio checkpoint files (``nerfstudio_models/step-N.ckpt``): which steps a folder holds, which file
-``--load-dir [--load-step]`` means, and reading one with a one-line error naming the file. Used by the trainer
-(``--load-dir``) and the benchmark harness (resuming its runs)."""
+"""nerfstudio run files: checkpoints (``nerfstudio_models/step-N.ckpt``: which steps a folder holds, which file
+``--load-dir [--load-step]`` means, reading one) and a run's ``config.yml``, each read with a one-line error naming
+the file. Used by the trainer (``--load-dir``), dualdiff3d-train (``--load-config``) and the benchmark harness."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 import torch
+import yaml
 
 from dualdiff3d_ns.errors import DualDiff3DError, first_line
 
@@ -58,3 +59,20 @@ def read_checkpoint(path: Path) -> Dict[str, Any]:
     if missing:
         raise CheckpointError(f"{path}: not a nerfstudio checkpoint (no {', '.join(missing)})")
     return state
+
+
+def read_run_config(path: Path) -> Any:
+    """A run's config.yml as nerfstudio reads it back (yaml.Loader: the config classes it names are imported); one
+    CheckpointError naming the file when it is missing, unreadable, or not a nerfstudio TrainerConfig."""
+    path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: a folder; give the run's config.yml")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such run config (config.yml)")
+    try:
+        config = yaml.load(path.read_text(encoding="utf-8"), Loader=yaml.Loader)
+    except Exception as err:  # noqa: BLE001 - yaml and the classes it builds raise many types
+        raise CheckpointError(f"{path}: unreadable run config ({type(err).__name__}: {first_line(err)})") from None
+    if not all(hasattr(config, name) for name in ("pipeline", "method_name", "get_base_dir")):
+        raise CheckpointError(f"{path}: not a nerfstudio run config (it holds a {type(config).__name__})")
+    return config

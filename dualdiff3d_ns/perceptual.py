@@ -21,7 +21,7 @@ from typing import Dict, Iterable, Literal, Optional, Tuple
 import numpy as np
 import torch
 
-from dualdiff3d_ns.errors import DualDiff3DError, report_error
+from dualdiff3d_ns.errors import DualDiff3DError, first_line, report_error
 
 Backbone = Literal["alexnet", "vgg16"]
 
@@ -79,8 +79,12 @@ def find_npz(backbone: Backbone, weights_dir: Optional[Path] = None) -> Optional
 
 def torchvision_state_dict(npz_path: Path, backbone: Backbone) -> Dict[str, torch.Tensor]:
     """A strict-loadable torchvision state dict: real ``features.*`` tensors + zero-stride classifier placeholders."""
-    with np.load(npz_path) as data:
-        state = {k: torch.from_numpy(np.array(v)) for k, v in data.items() if k.startswith("features.")}
+    try:
+        with np.load(npz_path) as data:
+            state = {k: torch.from_numpy(np.array(v)) for k, v in data.items() if k.startswith("features.")}
+    except Exception as err:  # noqa: BLE001 - numpy / zipfile raise many types on a damaged file
+        raise MissingWeightsError(f"{npz_path}: unreadable npz ({type(err).__name__}: {first_line(err)}); copy it "
+                                  "again") from None
     if not state:
         raise MissingWeightsError(f"{npz_path}: holds no 'features.*' tensors; expected torchvision-named backbone weights")
     for name, shape in _CLASSIFIER_SHAPES[backbone].items():
@@ -96,6 +100,7 @@ def ensure_backbone(backbone: Backbone, weights_dir: Optional[Path] = None) -> P
     """
     target = hub_checkpoint_path(backbone)
     if target.is_file():
+        _check_cached(target)
         return target
     npz = find_npz(backbone, weights_dir)
     if npz is None and _download(backbone, target):  # online machines: torchvision's own file
@@ -113,6 +118,19 @@ def ensure_backbone(backbone: Backbone, weights_dir: Optional[Path] = None) -> P
     torch.save(state, tmp)
     os.replace(tmp, target)  # atomic: a concurrent reader never sees half a file
     return target
+
+
+def _check_cached(target: Path) -> None:
+    """A cached backbone file that torch cannot open (a truncated copy or download) is one MissingWeightsError now,
+    not a traceback at the first LPIPS evaluation. Reads the archive's index only (mmap), not the weights."""
+    try:
+        torch.load(target, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as err:  # noqa: BLE001 - torch raises RuntimeError / pickle / zip errors on damage
+        if "mmap" in str(err) and "zipfile" in str(err):
+            return  # torch's legacy (non-zip) format cannot be mapped: the full load later checks it
+        raise MissingWeightsError(f"{target}: unreadable cached LPIPS backbone ({type(err).__name__}: "
+                                  f"{first_line(err)}); delete it and run dualdiff3d-seed-weights, or copy torchvision's "
+                                  "file again") from None
 
 
 def _download(backbone: Backbone, target: Path) -> bool:

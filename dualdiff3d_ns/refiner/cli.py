@@ -9,6 +9,7 @@ With K > 1 the K samples are written as <out stem>_k<i><suffix> and --out holds 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -18,6 +19,8 @@ from .config import MODES
 from .loading import load_refiner
 
 PROG = "dualdiff3d-refine"
+OUTPUT_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+"""Names --out may have: formats PIL writes from an 8-bit RGB array."""
 
 
 class RefineArgumentError(DualDiff3DError, ValueError):
@@ -44,6 +47,8 @@ def _read_image(path: Path, flag: str):
     import torch
     from PIL import Image, UnidentifiedImageError
 
+    if path.is_dir():
+        raise RefineArgumentError(f"{flag} {path} is a folder; give one image file")
     if not path.is_file():
         raise FileNotFoundError(f"{flag} file not found: {path}")
     try:
@@ -72,6 +77,26 @@ def _check_no_overwrite(inputs: dict[str, Path | None], outputs: list[Path]) -> 
                 )
 
 
+def _check_writable(outputs: list[Path]) -> None:
+    """Refuse, before any work, an output that cannot be written: not an image name PIL writes, a folder, a parent
+    that is a file, or a place this user may not write to."""
+    for target in outputs:
+        if target.is_dir():
+            raise RefineArgumentError(f"--out {target} is a folder; give an image file name")
+        if target.suffix.lower() not in OUTPUT_SUFFIXES:
+            raise RefineArgumentError(f"--out {target}: the name must end in an image extension "
+                                      f"({', '.join(OUTPUT_SUFFIXES)})")
+        if target.exists() and not os.access(target, os.W_OK):
+            raise RefineArgumentError(f"--out {target}: the file exists and is not writable")
+        parent = target.parent
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir():
+            raise RefineArgumentError(f"--out {target}: {parent} is a file, not a folder")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise RefineArgumentError(f"--out {target}: no permission to write in {parent}")
+
+
 def _write_image(tensor, path: Path) -> None:
     import numpy as np
     from PIL import Image
@@ -89,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.num_samples < 1:
             raise RefineArgumentError(f"--num-samples must be >= 1, got {args.num_samples}")
         _check_no_overwrite({"--input": args.input, "--ref": args.ref}, _output_paths(args.out, args.num_samples))
+        _check_writable(_output_paths(args.out, args.num_samples))
         rendered = _read_image(args.input, "--input")
         refs = _read_image(args.ref, "--ref") if args.ref is not None else None
         with warnings.catch_warnings():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -224,6 +225,12 @@ class DualDiffConfig:
             raise RefinerConfigError(f"DualDiffConfig.mode must be one of {MODES}, got {self.mode!r}")
         if self.size not in SIZE_PRESETS:
             raise RefinerConfigError(f"DualDiffConfig.size must be one of {tuple(SIZE_PRESETS)}, got {self.size!r}")
+        steps = SD_TURBO_SCHEDULER_CONFIG["num_train_timesteps"]
+        if not (isinstance(self.timestep, int) and 0 <= self.timestep < steps):
+            raise RefinerConfigError(
+                f"DualDiffConfig.timestep must be an integer in [0, {steps - 1}], got {self.timestep}")
+        if not (math.isfinite(self.gamma) and self.gamma >= 0.0):
+            raise RefinerConfigError(f"DualDiffConfig.gamma must be a finite number >= 0, got {self.gamma}")
         if not 0.0 <= self.noise_strength <= 1.0:
             raise RefinerConfigError(f"DualDiffConfig.noise_strength must be in [0, 1], got {self.noise_strength}")
         if self.num_samples < 1:

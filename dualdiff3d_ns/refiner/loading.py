@@ -216,9 +216,17 @@ def _read_weights(file: Path) -> dict[str, torch.Tensor]:
         # the one saved (seen on an AMD EPYC host). A copy gets the allocator's alignment.
         return {k: v if v.data_ptr() % _ALIGNMENT == 0 else v.clone() for k, v in state.items()}
     try:
-        return torch.load(file, map_location="cpu", weights_only=True)
+        return _torch_load(file)
     except Exception as err:
         raise RefinerWeightsError(f"{file}: not a readable torch weights file ({_torch_load_reason(err)})") from None
+
+
+def _torch_load(path: Path) -> Any:
+    """torch.load, weights only, on the CPU; without torch's note on the file's pickle protocol (a refusal or the
+    loaded tensors say what matters)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+        return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def _torch_load_reason(err: Exception) -> str:
@@ -414,7 +422,7 @@ def _load_difix_folder(path: Path, device, overrides: dict, base_model: Path | N
 
 def _load_difix_pkl(path: Path, device, overrides: dict, base_model: Path | None) -> DualDiffRefiner:
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = _torch_load(path)
     except Exception as err:
         raise RefinerWeightsError(f"{path}: not a readable Difix training checkpoint ({_torch_load_reason(err)})") from None
     needed = ("state_dict_unet", "state_dict_vae", "rank_vae")

@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
 import torch
-import yaml
 from torch import Tensor
 
 from dualdiff3d_ns import checkpoints
@@ -160,7 +159,7 @@ def load_teacher_model(config_path: Path, device: Union[torch.device, str]):
     config_path = Path(config_path)
     if not config_path.is_file():
         raise TeacherError(f"{config_path}: teacher run config not found (train the teacher run first)")
-    config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    config = checkpoints.read_run_config(config_path)
     models = config_path.parent / "nerfstudio_models"
     steps = checkpoints.checkpoint_steps(models)
     if not steps:
