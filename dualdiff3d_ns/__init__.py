@@ -1,6 +1,10 @@
 """dualdiff3d-ns: DualDiff3D (sparse-view 3D Gaussian Splatting with a dual-branch diffusion refiner) for nerfstudio."""
 
+from dualdiff3d_ns.errors import quiet_library_warnings
+
 __version__ = "0.1.0"
+
+quiet_library_warnings()  # first: before this package imports torch, nerfstudio, diffusers (entry points only)
 
 
 def _allow_numpy_scalars_in_checkpoints() -> None:

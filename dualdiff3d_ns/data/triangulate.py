@@ -210,9 +210,13 @@ def _fundamental(a: _View, b: _View) -> np.ndarray:
 def _features(views: List[_View], config: TriangulationConfig) -> List[Tuple[np.ndarray, np.ndarray]]:
     options = pycolmap.FeatureExtractionOptions()
     options.sift.max_num_features = config.max_num_features
-    with warnings.catch_warnings():  # pycolmap 4.2 marks Sift deprecated; its successor returns no arrays yet
-        warnings.simplefilter("ignore", DeprecationWarning)
-        sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
+    level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, pycolmap.logging.WARNING  # no glog INFO
+    try:
+        with warnings.catch_warnings():  # pycolmap 4.2 marks Sift deprecated; its successor returns no arrays yet
+            warnings.simplefilter("ignore", DeprecationWarning)
+            sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
+    finally:
+        pycolmap.logging.minloglevel = level
     feats = []
     for view in views:
         gray = np.ascontiguousarray(cv2.cvtColor(view.image, cv2.COLOR_RGB2GRAY))
