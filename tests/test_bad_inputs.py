@@ -1,19 +1,23 @@
-"""Bad inputs stop at start-up with ONE line naming the file or field, no traceback, and change nothing (issue 13).
+"""Bad inputs stop at start-up with ONE line naming the file or field, no traceback, before the first iteration,
+and change nothing (issues 13 and 24).
 
-Each case runs the real console script (ns-train, dualdiff3d-train, dualdiff3d-refine, dualdiff3d-sample,
-dualdiff3d-seed-weights) on a damaged copy of the sample scene. Every case fails before the first iteration, so the
-cost is the scripts' start-up (~25 s of imports on a busy core); the cases run a few at a time in one module
-fixture and each test then reads its result.
+Each case runs a console script (ns-train, dualdiff3d-train, dualdiff3d-refine, dualdiff3d-sample,
+dualdiff3d-seed-weights) on a damaged copy of the sample scene or a tiny scene of another layout. The cases of
+issue 13 each run as a process of their own (~25 s of imports on a busy core), a few at a time; the later cases run
+one after another in one more process (tests/cli_batch.py: the entry-point function with sys.argv set, as the
+script runs it), so that each costs its own start-up work only. Each test then reads its case's result.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import pickle
 import re
 import shutil
 import subprocess
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +28,8 @@ import pytest
 from PIL import Image
 
 from dualdiff3d_ns.refiner import DEFAULT_WEIGHTS_DIR
-from tests.conftest import BIN
+from tests.conftest import BIN, SHARED
+from tests.test_data_sparse_parsers import make_blender, make_nerfstudio
 
 pytestmark = pytest.mark.slow
 
@@ -32,6 +37,8 @@ PARALLEL = 3  # subprocesses at once: start-up is mostly imports, partly waiting
 TIMEOUT_S = 300
 NS_FLAGS = ["--vis", "tensorboard", "--max-num-iterations", "2", "--pipeline.model.rasterizer-backend", "torch"]
 LLFF_TINY = ["llff-data", "--downscale-factor", "1"]  # the sample scene is written at its final size in images/
+PROGRESS_ROW = re.compile(r"^\s*\d+ \(\d+\.\d+%\)", re.MULTILINE)
+"""nerfstudio's progress rows: printed from the first iteration on; no case may reach one."""
 
 
 @dataclass
@@ -45,6 +52,10 @@ class Case:
     cwd: Optional[Path] = None
     prog: str = ""
     """The script name the line starts with (`<prog>: error: `); default: the command's first word."""
+    batch: bool = False
+    """Run in the shared process of tests/cli_batch.py (cmd[0] names the console script)."""
+    gone: List[Path] = field(default_factory=list)
+    """Paths the failed start must not leave behind (the run folder it would have made)."""
 
 
 def digest(path: Path) -> str:
@@ -235,6 +246,174 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
     return cases
 
 
+def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
+    """Issue 24's cases: camera sanity in every dataparser, late failures moved to set-up, refiner values, damaged
+    LPIPS backbones and run configs, dualdiff3d-refine's output path, and interrupts' neighbours."""
+    out = root / "outputs"
+    cases: Dict[str, Case] = {}
+
+    def train(name: str, scene: Path, expect: List[str], parser: List[str], method: str = "dualdiff3d-plain",
+              extra=(), env=None, watched=None) -> None:
+        slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+        cmd = ["ns-train", method, "--data", str(scene), "--output-dir", str(out), "--experiment-name", slug,
+               *NS_FLAGS, "--pipeline.model.init", "random", *extra, *parser]
+        cases[name] = Case(cmd, expect, watched or [scene], env=env or {}, prog="ns-train", batch=True,
+                           gone=[out / slug])
+
+    def preset(name: str, scene: Path, expect: List[str], extra=(), env=None) -> None:
+        slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+        cmd = ["dualdiff3d-train", "sample-scene", "--data", str(scene), "--output-dir", str(out),
+               "--experiment-name", slug, *NS_FLAGS, *extra]
+        cases[name] = Case(cmd, expect, [scene], env=env or {}, batch=True, gone=[out / slug])
+
+    # --- camera sanity: LLFF (the sample scene's layout)
+    scene = _copy(sample, root, "duplicated-pose")
+    _edit_poses(scene, lambda rows: np.concatenate([rows[:3], rows[2:3], rows[4:]]))
+    train("llff: two images with the same pose", scene, ["poses_bounds.npy: images 2", "and 3", "same position"],
+          LLFF_TINY)
+    scene = _copy(sample, root, "one-position")
+
+    def one_position(rows):
+        poses = rows[:, :15].reshape(-1, 3, 5)
+        poses[:, :, 3] = poses[0, :, 3]
+        rows[:, :15] = poses.reshape(-1, 15)
+        return rows
+
+    _edit_poses(scene, one_position)
+    train("llff: every camera at one position", scene, ["poses_bounds.npy: all 24 cameras are at one position"],
+          LLFF_TINY)
+    scene = _copy(sample, root, "unpadded-names")
+    for i, image in enumerate(sorted((scene / "images").iterdir())):
+        image.rename(image.with_name(f"img{i + 1}.png"))
+    train("llff: numbered names whose text order is not their numeric order", scene,
+          ["images/: image names sort differently as text (img10.png before img2.png)", "zero-padded"], LLFF_TINY)
+
+    # --- camera sanity: nerfstudio-sparse (transforms.json)
+    def nerfstudio(name: str, edit=None, **meta) -> Path:
+        scene = make_nerfstudio(root / name, **meta)
+        if edit is not None:
+            data = json.loads((scene / "transforms.json").read_text())
+            edit(data)
+            (scene / "transforms.json").write_text(json.dumps(data))
+        return scene
+
+    train("nerfstudio-sparse: zero focal length", nerfstudio("zero-focal", fl_x=0.0),
+          ["transforms.json: the camera of image 0 (frame_000.png) has focal length fx = 0"], ["nerfstudio-sparse"])
+    train("nerfstudio-sparse: NaN focal length", nerfstudio("nan-focal", fl_y=float("nan")),
+          ["has focal length fy = nan"], ["nerfstudio-sparse"])
+    train("nerfstudio-sparse: negative principal point", nerfstudio("negative-cx", cx=-8.0),
+          ["has principal point cx = -8"], ["nerfstudio-sparse"])
+    train("nerfstudio-sparse: images smaller than the intrinsics say", nerfstudio("wrong-size", w=32, h=24),
+          ["images/frame_", "image is 16x12 but transforms.json gives its camera 32x24"], ["nerfstudio-sparse"])
+
+    def duplicate(data):
+        data["frames"][4]["transform_matrix"] = data["frames"][5]["transform_matrix"]
+
+    train("nerfstudio-sparse: two frames with the same pose", nerfstudio("duplicated-frame", edit=duplicate),
+          ["transforms.json: images 6 (frame_006.png) and 7 (frame_007.png) are taken from the same position"],
+          ["nerfstudio-sparse"])
+
+    # --- camera sanity: blender-sparse
+    scene = make_blender(root / "zero-angle", {"train": 5})
+    meta = json.loads((scene / "transforms_train.json").read_text())
+    (scene / "transforms_train.json").write_text(json.dumps({**meta, "camera_angle_x": 0.0}))
+    train("blender-sparse: zero field of view", scene, ["transforms_*.json: the camera of image 0", "fx = inf"],
+          ["blender-sparse"])
+    scene = make_blender(root / "odd-image", {"train": 5})
+    Image.fromarray(np.full((16, 16, 4), 255, np.uint8), "RGBA").save(scene / "train" / "r_1.png")
+    train("blender-sparse: an image of another size than the first", scene,
+          ["train/r_1.png: image is 16x16 but transforms_*.json gives its camera 8x8"], ["blender-sparse"])
+
+    # --- what used to fail in the first iteration fails in set-up, and the earlier run's folder stays as it was
+    good_run = out / "earlier" / "dualdiff3d-plain" / "kept"
+    (good_run / "nerfstudio_models").mkdir(parents=True)
+    (good_run / "config.yml").write_text("# the earlier run's config\n")
+    (good_run / "dataparser_transforms.json").write_text("{}\n")
+    (good_run / "nerfstudio_models" / "step-000000299.ckpt").write_bytes(b"checkpoint")
+    scene = _copy(sample, root, "backend")
+    cases["rasterizer backend gsplat on a CPU machine, in an earlier run's folder"] = Case(
+        ["ns-train", "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), "--experiment-name",
+         "earlier", "--timestamp", "kept", *NS_FLAGS, "--pipeline.model.init", "random",
+         "--pipeline.model.rasterizer-backend", "gsplat", "--machine.device-type", "cpu", *LLFF_TINY],
+        ["gsplat 1.4.0 runs on CUDA tensors only"], [scene, good_run], prog="ns-train", batch=True)
+
+    # --- rro.refiner.* values no refiner accepts: one line at set-up, not a traceback at the first round
+    scene = _copy(sample, root, "refiner-values")
+    flag = "--pipeline.datamanager.rro.refiner."
+    for field_name, value, expect in [("timestep", "1000", "rro.refiner.timestep must be an integer in [0, 999]"),
+                                      ("gamma", "-1", "rro.refiner.gamma must be a finite number >= 0"),
+                                      ("noise-strength", "1.5", "rro.refiner.noise_strength must be in [0, 1]"),
+                                      ("pad-multiple", "0", "rro.refiner.pad_multiple must be >= 1"),
+                                      ("sdpa-backends", "FAST", "rro.refiner.sdpa_backends: unknown SDPBackend")]:
+        preset(f"rro.refiner.{field_name} {value}", scene, [expect], extra=[f"{flag}{field_name}", value])
+
+    # --- damaged LPIPS backbones (model set-up reads them)
+    weights = root / "truncated-npz"
+    weights.mkdir()
+    npz = SHARED / "weights" / "lpips_alexnet.npz"
+    (weights / "lpips_alexnet.npz").write_bytes(npz.read_bytes()[:4096])
+    scene = _copy(sample, root, "lpips")
+    train("a truncated lpips_alexnet.npz", scene, ["lpips_alexnet.npz: unreadable npz"], LLFF_TINY,
+          env={"TORCH_HOME": str(root / "empty-torch-home-npz"), "DUALDIFF3D_WEIGHTS_DIR": str(weights)},
+          watched=[scene, weights])
+    cache = root / "truncated-cache" / "hub" / "checkpoints"
+    cache.mkdir(parents=True)
+    (cache / "alexnet-owt-7be5be79.pth").write_bytes(b"PK\x03\x04" + b"\0" * 4096)
+    train("a truncated cached AlexNet backbone", scene, ["alexnet-owt-7be5be79.pth: unreadable cached LPIPS backbone"],
+          LLFF_TINY, env={"TORCH_HOME": str(root / "truncated-cache")}, watched=[scene, cache])
+    seed = ["dualdiff3d-seed-weights", "--backbones", "alexnet"]
+    cases["dualdiff3d-seed-weights from a truncated npz"] = Case(
+        [*seed, "--weights-dir", str(weights)], ["lpips_alexnet.npz: unreadable npz"], [weights],
+        env={"TORCH_HOME": str(root / "empty-torch-home-seed")}, batch=True)
+    cases["dualdiff3d-seed-weights over a truncated cached file"] = Case(
+        seed, ["unreadable cached LPIPS backbone", "delete it"], [cache],
+        env={"TORCH_HOME": str(root / "truncated-cache")}, batch=True)
+
+    # --- run configs given to dualdiff3d-train --load-config
+    configs = root / "run-configs"
+    configs.mkdir()
+    (configs / "not-yaml.yml").write_text("pipeline: [unclosed\n")
+    (configs / "other.yml").write_text("a: 1\n")
+    for name, target, expect in [("not YAML", configs / "not-yaml.yml", "not-yaml.yml: unreadable run config"),
+                                 ("a folder", configs, "run-configs: a folder; give the run's config.yml"),
+                                 ("another YAML", configs / "other.yml", "other.yml: not a nerfstudio run config")]:
+        cases[f"--load-config: {name}"] = Case(
+            ["dualdiff3d-train", "sample-scene", "--data", str(sample), "--output-dir", str(out), *NS_FLAGS,
+             "--load-config", str(target)], [expect], [configs], batch=True)
+
+    # --- dualdiff3d-refine checks its output before any work
+    refine_dir = _copy(sample, root, "refine-out")
+    image = _first_image(refine_dir)
+    (root / "a-file").write_text("x")
+    refine = ["dualdiff3d-refine", "--input", str(image), "--mode", "difix", "--out"]
+    for name, target, expect in [
+            ("--out without an image extension", root / "refined.txt", "must end in an image extension"),
+            ("--out inside a file", root / "a-file" / "refined.png", "a-file is a file, not a folder"),
+            ("--out is a folder", refine_dir, "is a folder; give an image file name")]:
+        cases[f"refine {name}"] = Case([*refine, str(target)], [expect], [refine_dir, root / "a-file"], batch=True)
+    cases["refine --input is a folder"] = Case(
+        ["dualdiff3d-refine", "--input", str(refine_dir / "images"), "--mode", "difix", "--out",
+         str(root / "from-folder.png")], ["--input", "is a folder; give one image file"], [refine_dir], batch=True,
+        gone=[root / "from-folder.png"])
+    return cases
+
+
+def _run_batch(cases: Dict[str, Case], work: Path) -> Dict[str, subprocess.CompletedProcess]:
+    """Every batch case in one interpreter (tests/cli_batch.py); results shaped like subprocess.run's."""
+    names = list(cases)
+    spec = [{"prog": cases[n].cmd[0], "args": cases[n].cmd[1:], "env": cases[n].env,
+             "cwd": str(cases[n].cwd) if cases[n].cwd else None} for n in names]
+    (work / "cases.json").write_text(json.dumps(spec))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": ""}
+    proc = subprocess.run([sys.executable, "-m", "tests.cli_batch", str(work / "cases.json"), str(work / "results.json")],
+                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
+                          timeout=TIMEOUT_S * 4, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((work / "results.json").read_text())
+    return {n: subprocess.CompletedProcess(cases[n].cmd, r["returncode"], r["stdout"], r["stderr"])
+            for n, r in zip(names, results)}
+
+
 def _run(case: Case) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": "", **case.env}
     return subprocess.run(case.cmd, cwd=case.cwd, capture_output=True, text=True, timeout=TIMEOUT_S, env=env)
@@ -244,10 +423,13 @@ def _run(case: Case) -> subprocess.CompletedProcess:
 def scenes(sample_scene, tmp_path_factory):
     root = tmp_path_factory.mktemp("bad-inputs")
     os.environ.setdefault("XDG_CACHE_HOME", str(root / "cache"))  # llff-data's downscale cache, never the user's
-    cases = _build_cases(sample_scene, root)
+    single, batch = _build_cases(sample_scene, root), _build_batch_cases(sample_scene, root)
+    cases = {**single, **batch}
     before = {name: [digest(p) if p.exists() else None for p in case.watched] for name, case in cases.items()}
-    with ThreadPoolExecutor(max_workers=PARALLEL) as pool:
-        procs = dict(zip(cases, pool.map(_run, cases.values())))
+    with ThreadPoolExecutor(max_workers=PARALLEL + 1) as pool:
+        batched = pool.submit(_run_batch, batch, root)
+        procs = dict(zip(single, pool.map(_run, single.values())))
+        procs.update(batched.result())
     after = {name: [digest(p) if p.exists() else None for p in case.watched] for name, case in cases.items()}
     return {name: (cases[name], procs[name], before[name], after[name]) for name in cases}
 
@@ -261,10 +443,26 @@ CASE_NAMES = [
     "truncated refiner weights", "refiner weights file given for its folder", "a .pkl that is not a Difix checkpoint",
     "truncated --load-dir checkpoint", "--load-dir without checkpoints", "--load-step that is not in --load-dir",
 ]
+BATCH_CASE_NAMES = [  # issue 24
+    "llff: two images with the same pose", "llff: every camera at one position",
+    "llff: numbered names whose text order is not their numeric order",
+    "nerfstudio-sparse: zero focal length", "nerfstudio-sparse: NaN focal length",
+    "nerfstudio-sparse: negative principal point", "nerfstudio-sparse: images smaller than the intrinsics say",
+    "nerfstudio-sparse: two frames with the same pose", "blender-sparse: zero field of view",
+    "blender-sparse: an image of another size than the first",
+    "rasterizer backend gsplat on a CPU machine, in an earlier run's folder",
+    "rro.refiner.timestep 1000", "rro.refiner.gamma -1", "rro.refiner.noise-strength 1.5",
+    "rro.refiner.pad-multiple 0", "rro.refiner.sdpa-backends FAST",
+    "a truncated lpips_alexnet.npz", "a truncated cached AlexNet backbone",
+    "dualdiff3d-seed-weights from a truncated npz", "dualdiff3d-seed-weights over a truncated cached file",
+    "--load-config: not YAML", "--load-config: a folder", "--load-config: another YAML",
+    "refine --out without an image extension", "refine --out inside a file", "refine --out is a folder",
+    "refine --input is a folder",
+]
 
 
-@pytest.mark.parametrize("name", CASE_NAMES)
-def test_a_bad_input_stops_with_one_line_and_changes_nothing(scenes, name):
+@pytest.mark.parametrize("name", CASE_NAMES + BATCH_CASE_NAMES)
+def test_a_bad_input_stops_with_one_line_before_training_and_changes_nothing(scenes, name):
     case, proc, before, after = scenes[name]
     shown = f"{' '.join(case.cmd)}\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-3000:]}"
     assert proc.returncode == 2, shown
@@ -274,11 +472,16 @@ def test_a_bad_input_stops_with_one_line_and_changes_nothing(scenes, name):
     assert lines and re.match(rf"^{re.escape(prog)}: error: \S", lines[-1]), shown
     for part in case.expect:
         assert part in lines[-1], shown
+    if prog.startswith("dualdiff3d-"):  # our own entry points: the line is alone on stderr (no library warnings)
+        assert len(lines) == 1, shown
+    assert not PROGRESS_ROW.search(proc.stdout), f"training began: {shown}"
     assert before == after, f"inputs changed: {case.watched}"
+    for path in case.gone:
+        assert not path.exists(), f"{path} left behind by the failed start"
 
 
 def test_every_case_is_checked(scenes):
-    assert sorted(scenes) == sorted(CASE_NAMES)
+    assert sorted(scenes) == sorted(CASE_NAMES + BATCH_CASE_NAMES)
 
 
 def test_the_good_run_folder_is_untouched_by_a_failing_start(scenes):
