@@ -49,7 +49,7 @@ def test_blender_sparse_on_lego_picks_three_views_of_the_hundred():
 
 def make_blender(root: Path, counts: dict) -> Path:
     """A tiny Blender scene: RGBA 8x8 images, left half transparent; one transforms file per split given."""
-    for k, (split, n) in enumerate(counts.items()):
+    for split, n in counts.items():
         (root / split).mkdir(parents=True)
         frames = []
         for i in range(n):
@@ -58,7 +58,7 @@ def make_blender(root: Path, counts: dict) -> Path:
             rgba[:, 4:, 3] = 255
             Image.fromarray(rgba, "RGBA").save(root / split / f"r_{i}.png")
             pose = np.eye(4)
-            pose[:3, 3] = [0.5 * k, -4.0, float(i)]  # each split's cameras at their own places
+            pose[:3, 3] = [0.0, -4.0, float(i)]
             frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": pose.tolist()})
         (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.69, "frames": frames}))
     return root
