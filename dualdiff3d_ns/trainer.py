@@ -48,6 +48,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
 from dualdiff3d_ns.errors import DualDiff3DError, first_line, one_line_errors, report_error
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
+from dualdiff3d_ns.paths import cannot_write
 from dualdiff3d_ns.rasterize import select_backend
 from dualdiff3d_ns.run_folder import RunFolderGuard
 from dualdiff3d_ns.rro.datamanager import RRODatamanager
@@ -62,6 +63,10 @@ scene as the plain phase left it, with its optimizer state: the checkpoint about
 
 class TrainingInterrupted(DualDiff3DError):
     """SIGTERM / SIGINT stopped training; the message names the checkpoint written and how to resume."""
+
+
+class RunFolderError(DualDiff3DError, OSError):
+    """The run folder cannot be written (a file in its place, no permission)."""
 
 
 class _StartSignal(KeyboardInterrupt):
@@ -145,52 +150,60 @@ class DualDiff3DTrainer(Trainer):
 
     config: DualDiff3DTrainerConfig
 
-    def __init__(self, config: TrainerConfig, local_rank: int = 0, world_size: int = 1) -> None:
-        # From here on a stop signal is ours: nerfstudio's launch() would swallow Ctrl-C's KeyboardInterrupt (exit 0).
-        self._signal_handlers: Dict[int, Any] = {}
-        if threading.current_thread() is threading.main_thread():
-            self._signal_handlers = {signal.SIGTERM: signal.signal(signal.SIGTERM, self._on_start_signal),
-                                     signal.SIGINT: signal.signal(signal.SIGINT, self._on_start_signal)}
-        super().__init__(config, local_rank=local_rank, world_size=world_size)
-
     def setup(self, test_mode: Literal["test", "val", "inference"] = "val") -> None:
         # The state the plain twin starts from (rro.final_guard_plain_twin); a resumed run reads it from its checkpoint.
         self._twin_fork: Optional[Dict[str, Any]] = None
-        # Until the first iteration finished, a failing start undoes its writes to the run folder.
-        self._start_guard: Optional[RunFolderGuard] = (RunFolderGuard.take(self.base_dir) if comms.is_main_process()
-                                                       else None)
+        self._start_guard: Optional[RunFolderGuard] = None
+        # A stop signal in set-up is ours: nerfstudio's launch() would swallow Ctrl-C's KeyboardInterrupt (exit 0).
+        handlers = self._install_signal_handlers(self._on_start_signal)
         try:
             with one_line_errors():
+                problem = cannot_write(self.base_dir, folder=True)
+                if problem is not None:  # nerfstudio would fail with a traceback at the end of set-up
+                    raise RunFolderError(f"--output-dir {self.config.output_dir}: {problem}")
+                if comms.is_main_process():  # until the first iteration finished, a failing start is undone
+                    self._start_guard = RunFolderGuard.take(self.base_dir)
                 super().setup(test_mode=test_mode)
                 # Fails in the first iteration otherwise, after nerfstudio wrote into the run folder.
                 select_backend(self.pipeline.model.config.rasterizer_backend, torch.device(self.device).type)
             self._setup_callbacks()
         except KeyboardInterrupt as stop:
-            self._undo_start()
-            self._restore_signal_handlers()
+            self._install_signal_handlers(signal.SIG_IGN)  # stopping already: a further signal must not cut it short
+            kept = self._undo_start()
             name = stop.args[0] if isinstance(stop, _StartSignal) else "SIGINT"
             raise SystemExit(report_error(TrainingInterrupted(
-                f"{name} during set-up: stopped before the first iteration; the run folder is as it was"))) from None
+                f"{name} during set-up: stopped before the first iteration; "
+                + ("the run folder is as it was" if kept else "see the log for what could not be restored")))) from None
         except BaseException:
+            self._install_signal_handlers(signal.SIG_IGN)
             self._undo_start()
-            self._restore_signal_handlers()
             raise
+        finally:
+            self._restore_signal_handlers(handlers)
 
-    def _restore_signal_handlers(self) -> None:
-        for sig, handler in getattr(self, "_signal_handlers", {}).items():
+    def _install_signal_handlers(self, handler) -> Dict[int, Any]:
+        """`handler` for SIGTERM and SIGINT (main thread only); returns the handlers it replaced."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        return {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    @staticmethod
+    def _restore_signal_handlers(handlers: Dict[int, Any]) -> None:
+        for sig, handler in handlers.items():
             signal.signal(sig, handler)
-        self._signal_handlers = {}
 
     def _on_start_signal(self, signum, frame) -> None:
         raise _StartSignal(signal.Signals(signum).name)
 
-    def _undo_start(self) -> None:
-        """A failing start: put the run folder back as it was (RunFolderGuard)."""
+    def _undo_start(self) -> bool:
+        """A failing start: put the run folder back as it was (RunFolderGuard); False if a file could not be."""
         guard, self._start_guard = self._start_guard, None
-        if guard is not None:
-            undone = guard.restore()
-            if undone:
-                CONSOLE.log(f"failed start undone: {undone}")
+        if guard is None:
+            return True
+        undone = guard.restore()
+        if undone:
+            CONSOLE.log(f"failed start undone: {undone}")
+        return not guard.lost
 
     def _commit_start(self, step: int) -> None:
         """Last AFTER_TRAIN_ITERATION callback: the first iteration finished, the run folder is this run's now."""
@@ -217,9 +230,7 @@ class DualDiff3DTrainer(Trainer):
 
     def train(self) -> None:
         self._stop_signal = None
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, self._on_stop_signal)
+        handlers = self._install_signal_handlers(self._on_stop_signal)
         try:
             with one_line_errors():
                 try:
@@ -231,10 +242,12 @@ class DualDiff3DTrainer(Trainer):
                     raise TrainingInterrupted(f"{self._stop_signal} after the last step: saved "
                                               f"{self.checkpoint_dir / f'step-{self.step:09d}.ckpt'}")
         except BaseException:
-            self._undo_start()  # nothing to undo once the first iteration finished
+            if self._start_guard is not None:  # the first iteration did not finish: undo the start, undisturbed
+                self._install_signal_handlers(signal.SIG_IGN)
+                self._undo_start()
             raise
         finally:
-            self._restore_signal_handlers()
+            self._restore_signal_handlers(handlers)
 
     def _on_stop_signal(self, signum, frame) -> None:
         if self._stop_signal is not None and signum == signal.SIGINT:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -12,6 +14,8 @@ from typing import List
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+PROGRESS_ROW = re.compile(r"^\s*(\d+) \(\d+\.\d+%\)", re.MULTILINE)
+"""nerfstudio's progress rows (step, percent done): printed from the first iteration on."""
 BIN = Path(sys.executable).parent  # the console scripts of this environment (ns-train, dualdiff3d-sample, ...)
 SHARED = REPO.parent / "shared"
 
@@ -25,6 +29,16 @@ if (SHARED / "weights").is_dir():
     os.environ.setdefault("DUALDIFF3D_WEIGHTS_DIR", str(SHARED / "weights"))
 # torch >= 2.6 refuses nerfstudio checkpoints without this (ns-eval, ns-viewer, --load-dir).
 os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+
+
+def digest(path: Path) -> str:
+    """Hash of a file or of a folder's every file (names and contents)."""
+    sha = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        sha.update(str(file.relative_to(path.parent)).encode())
+        sha.update(file.read_bytes())
+    return sha.hexdigest()
 
 
 def shared_path(*parts: str) -> Path:

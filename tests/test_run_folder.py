@@ -11,7 +11,7 @@ from nerfstudio.scripts.train import main as ns_train_main
 from dualdiff3d_ns.method_configs import load_preset
 from dualdiff3d_ns.model import DualDiff3DModel
 from dualdiff3d_ns.run_folder import RunFolderGuard
-from tests.test_bad_inputs import digest
+from tests.conftest import digest
 
 
 def _earlier_run(folder: Path) -> Path:
@@ -37,6 +37,17 @@ def test_restore_undoes_new_changed_and_deleted_files(tmp_path):
     message = guard.restore()
     assert digest(run) == before
     assert "removed" in message and "config.yml" in message and "sparse_split.json" in message
+
+
+def test_symlinks_are_left_alone_and_checkpoints_only_checked(tmp_path):
+    run = _earlier_run(tmp_path / "run")
+    (run / "latest").symlink_to(run / "nerfstudio_models")
+    guard = RunFolderGuard.take(run)
+    assert guard.files[run / "nerfstudio_models" / "step-000000299.ckpt"].content is None  # not copied
+    (run / "nerfstudio_models" / "step-000000299.ckpt").write_bytes(b"changed")
+    message = guard.restore()
+    assert (run / "latest").is_symlink()
+    assert guard.lost == ["step-000000299.ckpt"] and "could not restore step-000000299.ckpt" in message
 
 
 def test_restore_of_a_new_folder_removes_it_and_only_the_ancestors_it_made(tmp_path):
@@ -96,4 +107,20 @@ def test_a_start_failing_in_set_up_leaves_the_earlier_run_as_it_was(sample_scene
     with pytest.raises(SystemExit) as stopped:
         ns_train_main(config)
     assert stopped.value.code == 2
+    assert digest(run) == before
+
+
+def test_a_ctrl_c_inside_the_first_iteration_exits_2_and_undoes_the_start(sample_scene, lpips_weights_dir, tmp_path,
+                                                                          monkeypatch, capsys):
+    def ctrl_c(self, *args, **kwargs):  # what our handler raises for a second SIGINT (nerfstudio's launch: exit 0)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(DualDiff3DModel, "get_loss_dict", ctrl_c)
+    config = _config(sample_scene, tmp_path / "outputs", "reused")
+    run = _earlier_run(config.get_base_dir())
+    before = digest(run)
+    with pytest.raises(SystemExit) as stopped:
+        ns_train_main(config)
+    assert stopped.value.code == 2
+    assert "error: second SIGINT at step 0: stopped at once" in capsys.readouterr().err
     assert digest(run) == before

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.conftest import BIN, run_cli
+from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, digest, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +22,6 @@ FLAGS = ["--vis", "tensorboard", "--logging.steps-per-log", "1", "--steps-per-sa
          "--pipeline.datamanager.cache-images", "gpu", "--pipeline.model.rasterizer-backend", "torch",
          "--pipeline.model.num-downscales", "0", "--pipeline.model.num-random", "500"]
 DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
-PROGRESS = re.compile(r"^\s*(\d+) \(\d+\.\d+%\)", re.MULTILINE)  # nerfstudio's progress rows
 
 
 def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(sample_scene, lpips_weights_dir,
@@ -74,20 +73,33 @@ def _wait_for(proc: subprocess.Popen, log: Path, ready, timeout: float = 600) ->
     raise AssertionError(f"never ready (exit {proc.poll()}):\n{log.read_text()[-3000:]}")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_a_stop_signal_during_set_up_exits_2_and_leaves_no_run_folder(sample_scene, lpips_weights_dir, tmp_path, sig):
+@pytest.mark.parametrize("sig,earlier", [(signal.SIGINT, False), (signal.SIGTERM, True)],
+                         ids=["SIGINT, new run folder", "SIGTERM, an earlier run's folder"])
+def test_a_stop_signal_during_set_up_exits_2_and_leaves_the_run_folder_as_it_was(sample_scene, lpips_weights_dir,
+                                                                                 tmp_path, sig, earlier):
     out = tmp_path / "outputs"
+    run = out / "demo" / "dualdiff3d-plain" / "kept"
+    if earlier:
+        (run / "nerfstudio_models").mkdir(parents=True)
+        (run / "config.yml").write_text("# the earlier run's config\n")
+        (run / "nerfstudio_models" / "step-000000099.ckpt").write_bytes(b"checkpoint")
+    before = digest(run) if earlier else None
     cmd = [str(BIN / "ns-train"), "dualdiff3d-plain", "--data", str(sample_scene), "--output-dir", str(out),
-           "--max-num-iterations", "50", *FLAGS, *DATA]  # init=triangulated: seconds of set-up after the split
+           "--experiment-name", "demo", "--timestamp", "kept", "--max-num-iterations", "50", *FLAGS, *DATA]
     log = tmp_path / "train.log"
     proc = _start(cmd, log, tmp_path)
-    _wait_for(proc, log, lambda text: "train: images" in text)  # the dataparser ran: set-up is under way
+    # init=triangulated: the model's set-up matches features for seconds after this line
+    _wait_for(proc, log, lambda text: "SIFT features per view" in text)
     proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=300)
     lines = [line for line in stderr.splitlines() if line.strip()]
     assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
-    assert lines[-1].startswith(f"ns-train: error: {sig.name} during set-up: stopped before the first iteration")
-    assert not out.exists(), sorted(out.rglob("*"))
+    assert lines[-1].startswith(f"ns-train: error: {sig.name} during set-up: stopped before the first iteration; "
+                                "the run folder is as it was"), lines[-1]
+    if earlier:
+        assert digest(run) == before
+    else:
+        assert not out.exists(), sorted(out.rglob("*"))
     assert not PROGRESS.search(log.read_text(errors="replace"))
 
 
