@@ -8,6 +8,7 @@ val / test views from the pool. Alpha is composited on `alpha_color` (white) exa
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from typing import List, Optional, Type
 
@@ -24,7 +25,6 @@ from dualdiff3d_ns.data.camera_checks import (
     check_rotations,
 )
 from dualdiff3d_ns.data.sparse_split import (
-    shown_path,
     SPLITS,
     DataError,
     SparseDataparserOutputs,
@@ -34,6 +34,7 @@ from dualdiff3d_ns.data.sparse_split import (
     log_split,
     refuse_rgb_copies,
     select_views,
+    shown_path,
     sparse_split_indices,
     sparse_split_record,
 )
@@ -87,15 +88,24 @@ class BlenderSparse(Blender):
             name = f"transforms_{s}.json"
             try:
                 with open(data / name, encoding="UTF-8") as file:
-                    frames = json.load(file).get("frames")
+                    meta = json.load(file)
+                frames = meta.get("frames")
             except (OSError, ValueError) as err:
                 raise DataError(f"{name}: unreadable ({type(err).__name__}: {err})") from None
             if not frames:
                 raise DataError(f"{name}: no frames")
+            angle = meta.get("camera_angle_x")
+            if isinstance(angle, (int, float)) and not 0.0 < angle < math.pi:
+                raise DataError(f"{name}: camera_angle_x = {angle:g}; the horizontal field of view must be in "
+                                "(0, pi) radians")
             try:
-                parts.append(super()._generate_dataparser_outputs(split=s))
+                part = super()._generate_dataparser_outputs(split=s)
             except (OSError, KeyError, ValueError, TypeError) as err:  # a missing field or first image
                 raise DataError(f"{name}: {type(err).__name__}: {err}") from None
+            # Within one file: test views may share a training pose in some datasets (another light, another time).
+            part_names = [str(shown_path(f, data)) for f in part.image_filenames]
+            check_camera_centres(part.cameras.camera_to_worlds, part_names, name)
+            parts.append(part)
 
         cams = [p.cameras for p in parts]
         cameras = Cameras(
@@ -111,7 +121,6 @@ class BlenderSparse(Blender):
         image_filenames = [f for p in parts for f in p.image_filenames]
         names = [str(shown_path(f, data)) for f in image_filenames]
         check_rotations(cameras.camera_to_worlds, names, "transforms_*.json")
-        check_camera_centres(cameras.camera_to_worlds, names, "transforms_*.json")
         check_intrinsics(cameras, names, "transforms_*.json")
         indices = sparse_split_indices(len(image_filenames), self.config.split)
         # Only the images some split uses are opened here; nerfstudio reads just the first of each file.

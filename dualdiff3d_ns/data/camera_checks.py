@@ -24,9 +24,11 @@ from dualdiff3d_ns.data.errors import DataError
 ROTATION_TOLERANCE = 1e-2
 """Largest |R^T R - I| entry and |det R - 1| a camera rotation may have (float32 poses are ~1e-6 off)."""
 COINCIDENT_CENTRES = 1e-5
-"""Two camera centres closer than this fraction of the cameras' spread (the largest distance between two centres)
-are one position: a duplicated pose. Chosen far below any real capture: 1,000 video frames along one path are
-~1e-3 of the spread apart; float32 poses round at ~1e-7."""
+"""Two camera centres closer than this fraction of the cameras' spread (the diagonal of their bounding box) are one
+position: a duplicated pose. Chosen far below any real capture: 1,000 video frames along one path are ~1e-3 of the
+spread apart; float32 poses round at ~1e-7."""
+_DISTANCE_ROWS = 1024
+"""Rows of the pairwise-distance matrix computed at once (memory stays ~O(N) for scenes of many thousand views)."""
 SIZE_TOLERANCE_PX = 1
 """An image may differ from its camera's width / height by this many pixels (rounding of a downscaled copy)."""
 
@@ -55,7 +57,7 @@ def check_rotations(camera_to_worlds: Tensor, names: Sequence[str], source: str)
 
 
 def check_camera_centres(camera_to_worlds: Tensor, names: Sequence[str], source: str) -> None:
-    """Camera positions [N, 3, 3] are finite and pairwise distinct (closer than COINCIDENT_CENTRES x the spread is
+    """Camera positions [N, 3, 4] are finite and pairwise distinct (closer than COINCIDENT_CENTRES x the spread is
     the same position); DataError naming the first image (pair) otherwise."""
     centres = torch.as_tensor(camera_to_worlds)[:, :3, 3].double()
     for i, centre in enumerate(centres):
@@ -64,20 +66,22 @@ def check_camera_centres(camera_to_worlds: Tensor, names: Sequence[str], source:
                             f"{[float(v) for v in centre]}; re-run the pose estimation or drop the image")
     if len(centres) < 2:
         return
-    distances = torch.cdist(centres, centres)
-    spread = float(distances.max())
+    spread = float(torch.linalg.norm(centres.max(dim=0).values - centres.min(dim=0).values))
     if spread == 0.0:
         raise DataError(f"{source}: all {len(centres)} cameras are at one position {[float(v) for v in centres[0]]}; "
                         "3D reconstruction needs views taken from different places")
-    distances.fill_diagonal_(float("inf"))
-    close = (distances < COINCIDENT_CENTRES * spread).nonzero()
-    if len(close):
-        i, j = sorted(int(v) for v in close[0])
-        raise DataError(
-            f"{source}: images {i} ({names[i]}) and {j} ({names[j]}) are taken from the same position (centres "
-            f"{float(distances[i, j]):.3g} apart, the cameras spread over {spread:.3g}): a duplicated pose? remove "
-            "one of them or re-run the pose estimation"
-        )
+    for start in range(0, len(centres), _DISTANCE_ROWS):
+        distances = torch.cdist(centres[start:start + _DISTANCE_ROWS], centres)
+        rows = torch.arange(len(distances))
+        distances[rows, rows + start] = float("inf")  # a camera and itself
+        close = (distances < COINCIDENT_CENTRES * spread).nonzero()
+        if len(close):
+            i, j = sorted((int(close[0, 0]) + start, int(close[0, 1])))
+            raise DataError(
+                f"{source}: images {i} ({names[i]}) and {j} ({names[j]}) are taken from the same position (centres "
+                f"{float(torch.linalg.norm(centres[i] - centres[j])):.3g} apart, the cameras spread over "
+                f"{spread:.3g}): a duplicated pose? remove one of them or re-run the pose estimation"
+            )
 
 
 def check_intrinsics(cameras: Cameras, names: Sequence[str], source: str) -> None:

@@ -26,7 +26,6 @@ from dualdiff3d_ns.data.camera_checks import (
     check_rotations,
 )
 from dualdiff3d_ns.data.sparse_split import (
-    shown_path,
     SPLITS,
     DataError,
     SparseDataparserOutputs,
@@ -40,6 +39,7 @@ from dualdiff3d_ns.data.sparse_split import (
     log_split,
     refuse_rgb_copies,
     select_views,
+    shown_path,
     sparse_split_indices,
     sparse_split_record,
 )
