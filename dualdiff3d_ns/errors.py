@@ -48,7 +48,10 @@ def quiet_library_warnings(argv0: Optional[str] = None) -> bool:
     whether the filter was installed. nerfstudio's CLIs load our plugin after their own imports: the warnings those
     imports raise are printed before this can run."""
     name = Path(sys.argv[0] if argv0 is None else argv0).name
-    if debug_wanted() or not name.startswith(ENTRY_POINTS):
+    if not name.startswith(ENTRY_POINTS):
+        return False
+    if debug_wanted():
+        warnings.simplefilter("default")  # everything, DeprecationWarnings included (Python hides those by default)
         return False
     for category in (FutureWarning, DeprecationWarning):
         warnings.filterwarnings("ignore", category=category, module=LIBRARY_MODULES)

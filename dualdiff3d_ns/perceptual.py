@@ -122,15 +122,19 @@ def ensure_backbone(backbone: Backbone, weights_dir: Optional[Path] = None) -> P
 
 def _check_cached(target: Path) -> None:
     """A cached backbone file that torch cannot open (a truncated copy or download) is one MissingWeightsError now,
-    not a traceback at the first LPIPS evaluation. Reads the archive's index only (mmap), not the weights."""
+    not a traceback at the first LPIPS evaluation. Reads the archive's index only (mmap), or, for torch's legacy
+    format (which cannot be mapped), the whole file."""
     try:
-        torch.load(target, map_location="cpu", weights_only=True, mmap=True)
+        try:
+            torch.load(target, map_location="cpu", weights_only=True, mmap=True)
+        except RuntimeError as err:
+            if "mmap" not in str(err):
+                raise
+            torch.load(target, map_location="cpu", weights_only=True)  # torch's legacy format: read it all
     except Exception as err:  # noqa: BLE001 - torch raises RuntimeError / pickle / zip errors on damage
-        if "mmap" in str(err) and "zipfile" in str(err):
-            return  # torch's legacy (non-zip) format cannot be mapped: the full load later checks it
         raise MissingWeightsError(f"{target}: unreadable cached LPIPS backbone ({type(err).__name__}: "
-                                  f"{first_line(err)}); delete it and run dualdiff3d-seed-weights, or copy torchvision's "
-                                  "file again") from None
+                                  f"{first_line(err)}); delete it and run dualdiff3d-seed-weights, or copy "
+                                  "torchvision's file again") from None
 
 
 def _download(backbone: Backbone, target: Path) -> bool:

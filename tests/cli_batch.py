@@ -19,6 +19,9 @@ import traceback
 from importlib.metadata import entry_points
 from pathlib import Path
 
+from nerfstudio.configs import base_config  # noqa: F401 - first: nerfstudio's writer and configs import each other
+from nerfstudio.utils import writer
+
 
 def _entry(prog: str):
     (point,) = [e for e in entry_points(group="console_scripts") if e.name == prog]
@@ -45,6 +48,7 @@ def run_case(case: dict) -> dict:
                 traceback.print_exc()
                 code = 1
     finally:
+        writer.EVENT_WRITERS.clear()  # nerfstudio's module-level writers of a case that got that far
         sys.argv = saved_argv
         os.chdir(saved_cwd)
         os.environ.clear()

@@ -10,7 +10,6 @@ script runs it), so that each costs its own start-up work only. Each test then r
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pickle
@@ -28,7 +27,7 @@ import pytest
 from PIL import Image
 
 from dualdiff3d_ns.refiner import DEFAULT_WEIGHTS_DIR
-from tests.conftest import BIN, SHARED
+from tests.conftest import BIN, PROGRESS_ROW, SHARED, digest
 from tests.test_data_sparse_parsers import make_blender, make_nerfstudio
 
 pytestmark = pytest.mark.slow
@@ -37,8 +36,6 @@ PARALLEL = 3  # subprocesses at once: start-up is mostly imports, partly waiting
 TIMEOUT_S = 300
 NS_FLAGS = ["--vis", "tensorboard", "--max-num-iterations", "2", "--pipeline.model.rasterizer-backend", "torch"]
 LLFF_TINY = ["llff-data", "--downscale-factor", "1"]  # the sample scene is written at its final size in images/
-PROGRESS_ROW = re.compile(r"^\s*\d+ \(\d+\.\d+%\)", re.MULTILINE)
-"""nerfstudio's progress rows: printed from the first iteration on; no case may reach one."""
 
 
 @dataclass
@@ -56,16 +53,6 @@ class Case:
     """Run in the shared process of tests/cli_batch.py (cmd[0] names the console script)."""
     gone: List[Path] = field(default_factory=list)
     """Paths the failed start must not leave behind (the run folder it would have made)."""
-
-
-def digest(path: Path) -> str:
-    """Hash of a file or of a folder's every file (names and contents)."""
-    sha = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for file in files:
-        sha.update(str(file.relative_to(path.parent)).encode())
-        sha.update(file.read_bytes())
-    return sha.hexdigest()
 
 
 def _copy(sample: Path, root: Path, name: str) -> Path:
@@ -252,19 +239,20 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
     out = root / "outputs"
     cases: Dict[str, Case] = {}
 
+    def slug(name: str) -> str:  # the case's experiment name: its run folder, which must not be left behind
+        return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
     def train(name: str, scene: Path, expect: List[str], parser: List[str], method: str = "dualdiff3d-plain",
               extra=(), env=None, watched=None) -> None:
-        slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
-        cmd = ["ns-train", method, "--data", str(scene), "--output-dir", str(out), "--experiment-name", slug,
+        cmd = ["ns-train", method, "--data", str(scene), "--output-dir", str(out), "--experiment-name", slug(name),
                *NS_FLAGS, "--pipeline.model.init", "random", *extra, *parser]
         cases[name] = Case(cmd, expect, watched or [scene], env=env or {}, prog="ns-train", batch=True,
-                           gone=[out / slug])
+                           gone=[out / slug(name)])
 
     def preset(name: str, scene: Path, expect: List[str], extra=(), env=None) -> None:
-        slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
         cmd = ["dualdiff3d-train", "sample-scene", "--data", str(scene), "--output-dir", str(out),
-               "--experiment-name", slug, *NS_FLAGS, *extra]
-        cases[name] = Case(cmd, expect, [scene], env=env or {}, batch=True, gone=[out / slug])
+               "--experiment-name", slug(name), *NS_FLAGS, *extra]
+        cases[name] = Case(cmd, expect, [scene], env=env or {}, batch=True, gone=[out / slug(name)])
 
     # --- camera sanity: LLFF (the sample scene's layout)
     scene = _copy(sample, root, "duplicated-pose")
@@ -317,7 +305,7 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
     scene = make_blender(root / "zero-angle", {"train": 5})
     meta = json.loads((scene / "transforms_train.json").read_text())
     (scene / "transforms_train.json").write_text(json.dumps({**meta, "camera_angle_x": 0.0}))
-    train("blender-sparse: zero field of view", scene, ["transforms_*.json: the camera of image 0", "fx = inf"],
+    train("blender-sparse: zero field of view", scene, ["transforms_train.json: camera_angle_x = 0"],
           ["blender-sparse"])
     scene = make_blender(root / "odd-image", {"train": 5})
     Image.fromarray(np.full((16, 16, 4), 255, np.uint8), "RGBA").save(scene / "train" / "r_1.png")
@@ -336,6 +324,13 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
          "earlier", "--timestamp", "kept", *NS_FLAGS, "--pipeline.model.init", "random",
          "--pipeline.model.rasterizer-backend", "gsplat", "--machine.device-type", "cpu", *LLFF_TINY],
         ["gsplat 1.4.0 runs on CUDA tensors only"], [scene, good_run], prog="ns-train", batch=True)
+
+    scene = _copy(sample, root, "output-dir")
+    (root / "outputs-file").write_text("not a folder\n")
+    cases["--output-dir is a file"] = Case(
+        ["ns-train", "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(root / "outputs-file"), *NS_FLAGS,
+         "--pipeline.model.init", "random", *LLFF_TINY], ["--output-dir", "outputs-file is a file, not a folder"],
+        [scene, root / "outputs-file"], prog="ns-train", batch=True)
 
     # --- rro.refiner.* values no refiner accepts: one line at set-up, not a traceback at the first round
     scene = _copy(sample, root, "refiner-values")
@@ -359,8 +354,9 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
     cache = root / "truncated-cache" / "hub" / "checkpoints"
     cache.mkdir(parents=True)
     (cache / "alexnet-owt-7be5be79.pth").write_bytes(b"PK\x03\x04" + b"\0" * 4096)
-    train("a truncated cached AlexNet backbone", scene, ["alexnet-owt-7be5be79.pth: unreadable cached LPIPS backbone"],
-          LLFF_TINY, env={"TORCH_HOME": str(root / "truncated-cache")}, watched=[scene, cache])
+    train("a truncated cached AlexNet backbone", scene,
+          ["alexnet-owt-7be5be79.pth: unreadable cached LPIPS backbone"], LLFF_TINY,
+          env={"TORCH_HOME": str(root / "truncated-cache")}, watched=[scene, cache])
     seed = ["dualdiff3d-seed-weights", "--backbones", "alexnet"]
     cases["dualdiff3d-seed-weights from a truncated npz"] = Case(
         [*seed, "--weights-dir", str(weights)], ["lpips_alexnet.npz: unreadable npz"], [weights],
@@ -405,9 +401,9 @@ def _run_batch(cases: Dict[str, Case], work: Path) -> Dict[str, subprocess.Compl
              "cwd": str(cases[n].cwd) if cases[n].cwd else None} for n in names]
     (work / "cases.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": ""}
-    proc = subprocess.run([sys.executable, "-m", "tests.cli_batch", str(work / "cases.json"), str(work / "results.json")],
-                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True,
-                          timeout=TIMEOUT_S * 4, env=env)
+    proc = subprocess.run(
+        [sys.executable, "-m", "tests.cli_batch", str(work / "cases.json"), str(work / "results.json")],
+        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=TIMEOUT_S * 4, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((work / "results.json").read_text())
     return {n: subprocess.CompletedProcess(cases[n].cmd, r["returncode"], r["stdout"], r["stderr"])
@@ -450,7 +446,7 @@ BATCH_CASE_NAMES = [  # issue 24
     "nerfstudio-sparse: negative principal point", "nerfstudio-sparse: images smaller than the intrinsics say",
     "nerfstudio-sparse: two frames with the same pose", "blender-sparse: zero field of view",
     "blender-sparse: an image of another size than the first",
-    "rasterizer backend gsplat on a CPU machine, in an earlier run's folder",
+    "rasterizer backend gsplat on a CPU machine, in an earlier run's folder", "--output-dir is a file",
     "rro.refiner.timestep 1000", "rro.refiner.gamma -1", "rro.refiner.noise-strength 1.5",
     "rro.refiner.pad-multiple 0", "rro.refiner.sdpa-backends FAST",
     "a truncated lpips_alexnet.npz", "a truncated cached AlexNet backbone",

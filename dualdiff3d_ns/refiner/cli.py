@@ -9,12 +9,12 @@ With K > 1 the K samples are written as <out stem>_k<i><suffix> and --out holds 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import warnings
 from pathlib import Path
 
 from ..errors import DualDiff3DError, report_error
+from ..paths import cannot_write
 from .config import MODES
 from .loading import load_refiner
 
@@ -86,15 +86,9 @@ def _check_writable(outputs: list[Path]) -> None:
         if target.suffix.lower() not in OUTPUT_SUFFIXES:
             raise RefineArgumentError(f"--out {target}: the name must end in an image extension "
                                       f"({', '.join(OUTPUT_SUFFIXES)})")
-        if target.exists() and not os.access(target, os.W_OK):
-            raise RefineArgumentError(f"--out {target}: the file exists and is not writable")
-        parent = target.parent
-        while not parent.exists():
-            parent = parent.parent
-        if not parent.is_dir():
-            raise RefineArgumentError(f"--out {target}: {parent} is a file, not a folder")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise RefineArgumentError(f"--out {target}: no permission to write in {parent}")
+        problem = cannot_write(target)
+        if problem is not None:
+            raise RefineArgumentError(f"--out {target}: {problem}")
 
 
 def _write_image(tensor, path: Path) -> None:
