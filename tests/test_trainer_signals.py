@@ -58,10 +58,10 @@ def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(s
     assert final.name == f"step-{saved + 3:09d}.ckpt"
 
 
-def _start(cmd, log: Path, cwd: Path) -> subprocess.Popen:
+def _start(cmd, log: Path, cwd: Path, **env: str) -> subprocess.Popen:
     stdout = open(log, "w")
     return subprocess.Popen(cmd, cwd=cwd, stdout=stdout, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "DUALDIFF3D_DEBUG": ""})
+                            env={**os.environ, "DUALDIFF3D_DEBUG": "", **env})
 
 
 def _wait_for(proc: subprocess.Popen, log: Path, ready, timeout: float = 600) -> None:
@@ -87,7 +87,7 @@ def test_a_stop_signal_during_set_up_exits_2_and_leaves_the_run_folder_as_it_was
     cmd = [str(BIN / "ns-train"), "dualdiff3d-plain", "--data", str(sample_scene), "--output-dir", str(out),
            "--experiment-name", "demo", "--timestamp", "kept", "--max-num-iterations", "50", *FLAGS, *DATA]
     log = tmp_path / "train.log"
-    proc = _start(cmd, log, tmp_path)
+    proc = _start(cmd, log, tmp_path, XDG_CACHE_HOME=str(tmp_path / "cache"))  # no cached points: triangulated now
     # init=triangulated: the model's set-up matches features for seconds after this line
     _wait_for(proc, log, lambda text: "SIFT features per view" in text)
     proc.send_signal(sig)
