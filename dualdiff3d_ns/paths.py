@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
+
+
+def absent_ancestors(target: Path) -> List[Path]:
+    """The folders above `target` that do not exist, innermost first (what writing `target` would create)."""
+    missing = []
+    parent = Path(target).parent
+    while not parent.exists() and parent != parent.parent:
+        missing.append(parent)
+        parent = parent.parent
+    return missing
 
 
 def cannot_write(target: Path, folder: bool = False) -> Optional[str]:
@@ -19,9 +29,8 @@ def cannot_write(target: Path, folder: bool = False) -> Optional[str]:
         if not os.access(target, os.W_OK | (os.X_OK if folder else 0)):
             return f"no permission to write {target}"
         return None
-    parent = target.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
+    missing = absent_ancestors(target)
+    parent = missing[-1].parent if missing else target.parent  # the first folder above that exists
     if not parent.is_dir():
         return f"{parent} is a file, not a folder"
     if not os.access(parent, os.W_OK | os.X_OK):

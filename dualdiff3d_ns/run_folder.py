@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterator, List, Optional, Set
 
+from dualdiff3d_ns.paths import absent_ancestors
+
 KEEP_BYTES = 32 * 2**20
 """Files up to this size are kept in memory while a start runs and written back if it changed them."""
 KEEP_TOTAL_BYTES = 128 * 2**20
@@ -73,11 +75,7 @@ class RunFolderGuard:
     @classmethod
     def take(cls, folder: Path) -> "RunFolderGuard":
         folder = Path(folder).absolute()
-        guard = cls(folder=folder, existed=folder.is_dir())
-        parent = folder.parent
-        while not parent.exists() and parent != parent.parent:
-            guard.absent_ancestors.append(parent)
-            parent = parent.parent
+        guard = cls(folder=folder, existed=folder.is_dir(), absent_ancestors=absent_ancestors(folder))
         if guard.existed:
             kept = 0
             for path in sorted(folder.rglob("*")):

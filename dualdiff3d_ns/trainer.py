@@ -166,16 +166,14 @@ class DualDiff3DTrainer(Trainer):
                 super().setup(test_mode=test_mode)
                 # Fails in the first iteration otherwise, after nerfstudio wrote into the run folder.
                 select_backend(self.pipeline.model.config.rasterizer_backend, torch.device(self.device).type)
-            self._setup_callbacks()
+            self._finish_setup()
         except KeyboardInterrupt as stop:
-            self._install_signal_handlers(signal.SIG_IGN)  # stopping already: a further signal must not cut it short
             kept = self._undo_start()
             name = stop.args[0] if isinstance(stop, _StartSignal) else "SIGINT"
             raise SystemExit(report_error(TrainingInterrupted(
                 f"{name} during set-up: stopped before the first iteration; "
                 + ("the run folder is as it was" if kept else "see the log for what could not be restored")))) from None
         except BaseException:
-            self._install_signal_handlers(signal.SIG_IGN)
             self._undo_start()
             raise
         finally:
@@ -196,7 +194,10 @@ class DualDiff3DTrainer(Trainer):
         raise _StartSignal(signal.Signals(signum).name)
 
     def _undo_start(self) -> bool:
-        """A failing start: put the run folder back as it was (RunFolderGuard); False if a file could not be."""
+        """A failing start: put the run folder back as it was (RunFolderGuard); False if a file could not be. Stop
+        signals are ignored from here on (the caller's `finally` puts its handlers back): the run is stopping already,
+        and a further signal must not cut the undo short."""
+        self._install_signal_handlers(signal.SIG_IGN)
         guard, self._start_guard = self._start_guard, None
         if guard is None:
             return True
@@ -209,7 +210,8 @@ class DualDiff3DTrainer(Trainer):
         """Last AFTER_TRAIN_ITERATION callback: the first iteration finished, the run folder is this run's now."""
         self._start_guard = None
 
-    def _setup_callbacks(self) -> None:
+    def _finish_setup(self) -> None:
+        """After nerfstudio's set-up: the split record, our callbacks, then config.yml."""
         self._record_initialisation()
         self.callbacks.insert(0, TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                                                   self._stop_if_signalled))
@@ -242,8 +244,7 @@ class DualDiff3DTrainer(Trainer):
                     raise TrainingInterrupted(f"{self._stop_signal} after the last step: saved "
                                               f"{self.checkpoint_dir / f'step-{self.step:09d}.ckpt'}")
         except BaseException:
-            if self._start_guard is not None:  # the first iteration did not finish: undo the start, undisturbed
-                self._install_signal_handlers(signal.SIG_IGN)
+            if self._start_guard is not None:  # the first iteration did not finish: undo the start
                 self._undo_start()
             raise
         finally:

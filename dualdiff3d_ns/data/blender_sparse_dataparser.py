@@ -84,6 +84,7 @@ class BlenderSparse(Blender):
         if "train" not in files:
             raise DataError(f"transforms_train.json: not found in {data}")
         parts: List[DataparserOutputs] = []
+        names: List[str] = []  # every image as messages name it, in pool order
         for s in files:
             name = f"transforms_{s}.json"
             try:
@@ -106,6 +107,7 @@ class BlenderSparse(Blender):
             part_names = [str(shown_path(f, data)) for f in part.image_filenames]
             check_camera_centres(part.cameras.camera_to_worlds, part_names, name)
             parts.append(part)
+            names += part_names
 
         cams = [p.cameras for p in parts]
         cameras = Cameras(
@@ -119,7 +121,6 @@ class BlenderSparse(Blender):
             camera_type=CameraType.PERSPECTIVE,
         )
         image_filenames = [f for p in parts for f in p.image_filenames]
-        names = [str(shown_path(f, data)) for f in image_filenames]
         check_rotations(cameras.camera_to_worlds, names, "transforms_*.json")
         check_intrinsics(cameras, names, "transforms_*.json")
         indices = sparse_split_indices(len(image_filenames), self.config.split)
