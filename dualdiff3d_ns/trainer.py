@@ -154,6 +154,7 @@ class DualDiff3DTrainer(Trainer):
         # The state the plain twin starts from (rro.final_guard_plain_twin); a resumed run reads it from its checkpoint.
         self._twin_fork: Optional[Dict[str, Any]] = None
         self._start_guard: Optional[RunFolderGuard] = None
+        self._exiting = False  # set once a stop signal ended the run: stop signals stay ignored until the process exits
         # A stop signal in set-up is ours: nerfstudio's launch() would swallow Ctrl-C's KeyboardInterrupt (exit 0).
         handlers = self._install_signal_handlers(self._on_start_signal)
         try:
@@ -177,7 +178,8 @@ class DualDiff3DTrainer(Trainer):
             self._undo_start()
             raise
         finally:
-            self._restore_signal_handlers(handlers)
+            if not self._exiting:
+                self._restore_signal_handlers(handlers)
 
     def _install_signal_handlers(self, handler) -> Dict[int, Any]:
         """`handler` for SIGTERM and SIGINT (main thread only); returns the handlers it replaced."""
@@ -191,7 +193,15 @@ class DualDiff3DTrainer(Trainer):
             signal.signal(sig, handler)
 
     def _on_start_signal(self, signum, frame) -> None:
+        self._ignore_stop_signals()
         raise _StartSignal(signal.Signals(signum).name)
+
+    def _ignore_stop_signals(self) -> None:
+        """The run is stopping on a signal: a further one (an impatient user's next Ctrl-C) must not break into the
+        undo, the checkpoint, the error line or the interpreter's exit hooks (torch's, nerfstudio's) with a
+        traceback. SIGINT and SIGTERM stay ignored until the process has exited; SIGKILL still ends it."""
+        self._install_signal_handlers(signal.SIG_IGN)
+        self._exiting = True
 
     def _undo_start(self) -> bool:
         """A failing start: put the run folder back as it was (RunFolderGuard); False if a file could not be. Stop
@@ -241,6 +251,7 @@ class DualDiff3DTrainer(Trainer):
                     raise TrainingInterrupted(f"second SIGINT at step {self.step}: stopped at once; the last "
                                               f"checkpoint in {self.checkpoint_dir} (if any) is the run") from None
                 if self._stop_signal is not None:  # stopped during the final guard: its result was saved
+                    self._ignore_stop_signals()
                     raise TrainingInterrupted(f"{self._stop_signal} after the last step: saved "
                                               f"{self.checkpoint_dir / f'step-{self.step:09d}.ckpt'}")
         except BaseException:
@@ -248,10 +259,12 @@ class DualDiff3DTrainer(Trainer):
                 self._undo_start()
             raise
         finally:
-            self._restore_signal_handlers(handlers)
+            if not self._exiting:
+                self._restore_signal_handlers(handlers)
 
     def _on_stop_signal(self, signum, frame) -> None:
         if self._stop_signal is not None and signum == signal.SIGINT:
+            self._ignore_stop_signals()
             raise KeyboardInterrupt  # a second Ctrl-C: stop now, as nerfstudio would
         self._stop_signal = signal.Signals(signum).name
         CONSOLE.print(f"[bold yellow]{self._stop_signal}: finishing this iteration, then saving a checkpoint")
@@ -271,6 +284,7 @@ class DualDiff3DTrainer(Trainer):
         if getattr(self, "_stop_signal", None) is None:
             return
         last = step - 1
+        self._ignore_stop_signals()  # the stop is decided: the checkpoint below is written whole
         if last < self._start_step:
             raise TrainingInterrupted(f"{self._stop_signal} before the first iteration: no checkpoint written")
         self.save_checkpoint(last)

@@ -111,8 +111,15 @@ def test_a_second_sigint_during_training_stops_at_once_with_exit_status_2(sample
     proc = _start(cmd, log, tmp_path)
     _wait_for(proc, log, lambda text: any(int(s) >= 3 for s in PROGRESS.findall(text)))
     proc.send_signal(signal.SIGINT)
-    time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    # An impatient user: Ctrl-C again and again until the process has gone. Whichever moment a further signal hits
+    # (the iteration, the checkpoint, the error line, the interpreter's exit hooks), no traceback may follow.
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+        try:
+            proc.send_signal(signal.SIGINT)
+        except ProcessLookupError:
+            break
     _, stderr = proc.communicate(timeout=300)
     lines = [line for line in stderr.splitlines() if line.strip()]
     # nerfstudio's launch() swallows KeyboardInterrupt and exits 0; here either signal ends the run with status 2.
