@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 # Rooms, bottom to top; a module belongs to the first room whose prefix matches its dotted name.
 ROOMS: List[Tuple[str, Tuple[str, ...]]] = [
-    ("base", ("errors", "checkpoints", "paper", "torch_utils", "config_fields", "geometry", "perceptual", "gaussian_optimizers",
+    ("base", ("errors", "checkpoints", "paper", "seeding", "torch_utils", "config_fields", "geometry", "perceptual", "gaussian_optimizers",
               "presets", "paths")),
     ("rasterize", ("rasterize",)),
     ("data", ("data",)),
