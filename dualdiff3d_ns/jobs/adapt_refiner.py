@@ -10,7 +10,8 @@ refiner may be used by that scene's run:
     ns-train dualdiff3d --data data/fern --pipeline.datamanager.rro.refiner-weights outputs/fern-refiner/refiner/final
 
 The split must be the run's (same `--num-train-views`, same test_every), which the LLFF / Blender dataparsers give
-for the same scene folder. Measured effect and cost: docs/refiner.md ("Scene-adaptive fine-tuning").
+for the same scene folder. Design: docs/refiner.md ("Scene-adaptive fine-tuning"); measured effect and cost:
+docs/experiments/2026-12-17-scene-adaptation.md.
 """
 
 from __future__ import annotations
