@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from dualdiff3d_ns import paper
 from dualdiff3d_ns.jobs.benchmarks import report
 from dualdiff3d_ns.jobs.benchmarks import schema
 from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
@@ -58,8 +59,8 @@ def test_main_table_puts_the_papers_numbers_beside_ours_as_reported():
     table = report.main_table(records)
     rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines() if line.startswith("| ")}
     assert rows["DualDiff3D (ours)"].split(" | ")[1] == f"16.25 ± {statistics.stdev([16.0, 16.5]):.2f}"
-    for paper, values in report.PAPER_LLFF.items():
-        row = rows[f"*{paper} (paper, reported)*"]
+    for name, values in paper.LLFF_RESULTS.items():
+        row = rows[f"*{name} (paper, reported)*"]
         assert all(f"*{values[v][0]:.2f}*" in row for v in (3, 6, 9))
     assert "16.34" in rows["*DualDiff3D (paper, reported)*"] and "14.11" in rows["*3DGS (paper, reported)*"]
 

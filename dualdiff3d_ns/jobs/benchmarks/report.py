@@ -22,29 +22,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
+from dualdiff3d_ns import paper
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.figures import pyplot, save_figure
 from .schema import ABLATION, BASE_OF, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError, parse_records
 from .init_report import init_sections, normalised
 from .teacher_report import is_teacher_record, teacher_sections
 
-# ------------------------------------------------------------------------------------- the paper's numbers (reported)
-PAPER_LLFF: Dict[str, Dict[int, Tuple[float, float, float]]] = {
-    "3DGS": {3: (14.11, 0.3819, 0.4666), 6: (18.69, 0.5687, 0.3237), 9: (20.50, 0.6508, 0.2726)},
-    "DIFIX3D": {3: (15.21, 0.4645, 0.4119), 6: (19.85, 0.6159, 0.2821), 9: (21.53, 0.6807, 0.2410)},
-    "DualDiff3D": {3: (16.34, 0.4981, 0.3835), 6: (20.35, 0.6709, 0.2611), 9: (21.89, 0.7106, 0.2154)},
-}
-"""Paper Table "Objective reconstruction results", LLFF, (PSNR, SSIM, LPIPS), averaged over 8 scenes."""
+# The paper's numbers (reported, not reproduced): dualdiff3d_ns.paper (LLFF_RESULTS, ABLATION_RESULTS,
+# RECONSTRUCTION_TIME_S).
 PAPER_ROW_OF = {"dualdiff3d-plain": "3DGS", "dualdiff3d-difix": "DIFIX3D", "dualdiff3d": "DualDiff3D"}
-PAPER_ABLATION: Dict[Tuple[str, str], Tuple[float, float, float]] = {
-    ("a", "dualdiff"): (15.43, 0.4649, 0.4031), ("a", "difix"): (15.21, 0.4645, 0.4119),
-    ("b", "dualdiff"): (15.71, 0.4733, 0.3910), ("b", "difix"): (15.44, 0.4699, 0.4100),
-    ("c", "dualdiff"): (16.04, 0.4877, 0.3881), ("c", "difix"): (15.79, 0.4764, 0.4012),
-    ("d", "dualdiff"): (16.34, 0.4981, 0.3835), ("d", "difix"): (15.96, 0.4811, 0.3903),
-}
-"""Paper Table "Ablation results for key components" (LLFF, 3 views), (PSNR, SSIM, LPIPS); its FID is not computed."""
-PAPER_RUNTIME_S = {"3DGS": 6 * 60 + 29, "DIFIX3D": 8 * 60 + 52, "DualDiff3D": 10 * 60 + 40}
-"""Paper Table "Runtime parameters" (reconstruction time, one RTX 4090)."""
+"""The benchmark methods that are rows of the paper's LLFF table, and those rows' names there."""
 OVERHEAD_GOAL = 1.3
 """This project's goal for DualDiff3D's wall time over plain 3DGS (the paper's is 10m40s / 6m29s = 1.65x)."""
 METRICS = (("psnr", "PSNR↑", 2), ("ssim", "SSIM↑", 4), ("lpips", "LPIPS↓", 4))
@@ -198,10 +186,10 @@ def main_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
             for k, _, d in METRICS:
                 row.append(_fmt(cell.mean[k], d, cell.std[k]) + ("" if cell.comparable else " †") if cell else "–")
         lines.append("| " + " | ".join(row) + " |")
-    for paper in PAPER_LLFF:
-        row = [f"*{paper} (paper, reported)*"]
+    for name in paper.LLFF_RESULTS:
+        row = [f"*{name} (paper, reported)*"]
         for v in views:
-            values = PAPER_LLFF[paper].get(v)
+            values = paper.LLFF_RESULTS[name].get(v)
             row += [f"*{values[i]:.{d}f}*" if values else "–" for i, (_, _, d) in enumerate(METRICS)]
         lines.append("| " + " | ".join(row) + " |")
     notes = []
@@ -266,10 +254,10 @@ def cost_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
                 _fmt(rollbacks, 1), overhead, _fmt(mean("peak_gpu_mb"), 0),
                 ", ".join(sorted({r["card"] for r in rows})),
             ]) + " |")
-    for name, seconds in PAPER_RUNTIME_S.items():
-        ratio = seconds / PAPER_RUNTIME_S["3DGS"]
+    for name, seconds in paper.RECONSTRUCTION_TIME_S.items():
+        ratio = seconds / paper.RECONSTRUCTION_TIME_S["3DGS"]
         lines.append(f"| *{name} (paper, reported)* | – | – | *{_minutes(seconds)}* | – | – | – | – | *{ratio:.2f}×* | – "
-                     "| *RTX 4090* |")
+                     f"| *{paper.RUNTIME_CARD}* |")
     return "\n".join(lines) + (
         f"\n\n- Wall time: the ns-train processes (start-up, data loading, training, checkpoints), not ns-eval. Time in "
         f"rounds: render + refine (K samples) + CDW of every refinement round (the loop's rro_summary.json); validation "
@@ -360,14 +348,14 @@ def ablation_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
             group = {a.refiner: a for a in ABLATION if a.variant == variant}
             psf, cdw = group["dualdiff"].psf, group["dualdiff"].cdw
             ours = [f"({variant})", "✓" if psf else "", "✓" if cdw else ""]
-            paper = [f"*({variant}) paper, reported*", "✓" if psf else "", "✓" if cdw else ""]
+            theirs = [f"*({variant}) paper, reported*", "✓" if psf else "", "✓" if cdw else ""]
             for refiner in ("dualdiff", "difix"):
                 cell = cells[v].get(group[refiner].preset)
                 ours += [_fmt(cell.mean[k], d, cell.std[k]) if cell else "–" for k, _, d in METRICS]
-                reported = PAPER_ABLATION[(variant, refiner)] if v == 3 else None
-                paper += [f"*{reported[i]:.{d}f}*" if reported else "–" for i, (_, _, d) in enumerate(METRICS)]
+                reported = paper.ABLATION_RESULTS[(variant, refiner)] if v == 3 else None
+                theirs += [f"*{reported[i]:.{d}f}*" if reported else "–" for i, (_, _, d) in enumerate(METRICS)]
             lines.append("| " + " | ".join(ours) + " |")
-            lines.append("| " + " | ".join(paper) + " |")
+            lines.append("| " + " | ".join(theirs) + " |")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n\nThe paper also reports FID, which this harness does not compute."
 
@@ -403,11 +391,11 @@ def plot_psnr_vs_views(records: Sequence[Mapping[str, Any]], path: Path, methods
         colour = COLOURS.get(m)
         if xs:
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=colour, label=f"{label_of(m, records)} (ours)")
-        paper = PAPER_ROW_OF.get(m)
-        if paper:
-            pv = sorted(PAPER_LLFF[paper])
-            ax.plot(pv, [PAPER_LLFF[paper][v][0] for v in pv], linestyle="--", marker="x", color=colour, alpha=0.7,
-                    label=f"{paper} (paper, reported)")
+        row_name = PAPER_ROW_OF.get(m)
+        if row_name:
+            pv = sorted(paper.LLFF_RESULTS[row_name])
+            ax.plot(pv, [paper.LLFF_RESULTS[row_name][v][0] for v in pv], linestyle="--", marker="x", color=colour,
+                    alpha=0.7, label=f"{row_name} (paper, reported)")
     ax.set_xlabel("training views")
     ax.set_ylabel("test PSNR (dB)")
     ax.set_xticks(sorted(set(views) | set(PAPER_VIEWS)))
