@@ -1,11 +1,10 @@
-"""The benchmark report (dualdiff3d-report): paper-style means ± std over seeds of scene means, compared on the runs
+"""The benchmark report (dualdiff3d-report): paper-style means ± half the range over seeds of scene means, compared on the runs
 every method finished, the paper's numbers beside ours marked as reported, the RRO overhead over plain 3DGS, and a
 markdown page with a PSNR plot and per-scene image grids, from result files or GPU bundles."""
 
 from __future__ import annotations
 
 import json
-import statistics
 import subprocess
 import sys
 import tarfile
@@ -36,13 +35,13 @@ def _record(scene, views, method, seed, psnr, wall=100.0, refine=None, images=No
     return record
 
 
-def test_cells_are_means_over_scenes_then_mean_and_std_over_seeds():
+def test_cells_are_means_over_scenes_then_mean_and_half_range_over_seeds():
     psnr = {("fern", 0): 14.0, ("fern", 1): 15.0, ("flower", 0): 16.0, ("flower", 1): 19.0}
     records = [_record(s, 3, "dualdiff3d", seed, v) for (s, seed), v in psnr.items()]
     cell = report.aggregate(records, ["dualdiff3d"], 3)["dualdiff3d"]
     per_seed = [np.mean([psnr[("fern", k)], psnr[("flower", k)]]) for k in (0, 1)]
     assert cell.mean["psnr"] == pytest.approx(np.mean(per_seed))
-    assert cell.std["psnr"] == pytest.approx(np.std(per_seed, ddof=1))
+    assert cell.spread["psnr"] == pytest.approx((max(per_seed) - min(per_seed)) / 2)
     assert cell.scenes == ["fern", "flower"] and cell.seeds == [0, 1] and cell.comparable
 
 
@@ -58,7 +57,8 @@ def test_main_table_puts_the_papers_numbers_beside_ours_as_reported():
     records = [_record("fern", 3, m, s, 14.0 + i + 0.5 * s) for i, m in enumerate(schema.MAIN_METHODS) for s in (0, 1)]
     table = report.main_table(records)
     rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines() if line.startswith("| ")}
-    assert rows["DualDiff3D (ours)"].split(" | ")[1] == f"16.25 ± {statistics.stdev([16.0, 16.5]):.2f}"
+    assert rows["DualDiff3D (ours)"].split(" | ")[1] == "16.25 ± 0.25"  # seeds 16.0 and 16.5: half their range
+    assert report.SPREAD_NOTE in table
     for name, values in paper.LLFF_RESULTS.items():
         row = rows[f"*{name} (paper, reported)*"]
         assert all(f"*{values[v][0]:.2f}*" in row for v in (3, 6, 9))
@@ -160,6 +160,9 @@ def test_cpu_and_gpu_figures_get_their_own_sections_and_rows_name_their_validati
     assert "## CPU" in cpu and "18.00" not in cpu and "18.00" in gpu
     every, against = cpu.split("### Against its own base")
     rows = {line.split(" | ")[2]: line for line in every.splitlines() if line.startswith("| fern | 3 | ")}
+    main = cpu.split("### Main table")[1]
+    # One spread in every table: the main table's 3DGS cell (one scene, seeds 17.0 / 17.4) is the every-row cell.
+    assert "17.20 ± 0.20" in rows["3DGS"] and "| 3DGS (ours) | 17.20 ± 0.20 |" in main
     assert "17.20 ± 0.20" in rows["3DGS"] and "none (real views only)" in rows["3DGS"] and "0/1" in rows["3DGS"]
     assert "held-out" in rows["DualDiff3D"] and "best, final" in rows["DualDiff3D"] and "30 / 15 + 28 / 17" in rows["DualDiff3D"]
     assert "| train |" in rows["DualDiff3D (val: train)"]

@@ -1,13 +1,19 @@
 """Report of the sparse-view benchmark (paper §Experiments): the JSON lines of ``dualdiff3d-sparse-view`` ->
-``docs/results.md`` with the paper-style LLFF table (mean ± std over seeds), the cost table (wall time, time inside
-refinement rounds, overhead over plain 3DGS), the 3-view ablation, a PSNR-vs-views plot and, per scene, an image grid
-of one test view (ground truth | each method | one pseudo-view and its CDW mask M).
+``docs/results.md`` with the paper-style LLFF table (mean over seeds of scene means), the cost table (wall time, time
+inside refinement rounds, overhead over plain 3DGS), the 3-view ablation, a PSNR-vs-views plot and, per scene, an image
+grid of one test view (ground truth | each method | one pseudo-view and its CDW mask M).
 
     dualdiff3d-report bench/sparse_view.jsonl --out docs/results.md
     dualdiff3d-report sparse_view.tar ablation.tar --out docs/results.md   # bundles from the GPU machine
 
 The paper's numbers stand beside ours, marked as reported (not reproduced here). Plots and grids go to
 ``<out dir>/<out stem>/`` (docs/results/).
+
+One spread everywhere: every "±" (and every error bar) is half the range over the seeds, (max − min) / 2, beside their
+mean; a single seed gets none. A cell has 1–3 seeds: too few for a standard deviation to mean anything (from 2 or 3
+seeds it is itself uncertain by 75 % or 50 %), and "± std" reads as a confidence interval that it is not. Half the
+range claims no more than was measured, how far apart the seeds landed: with 2 seeds, mean ± it is exactly the two
+results.
 """
 
 from __future__ import annotations
@@ -33,6 +39,9 @@ from .teacher_report import is_teacher_record, teacher_sections
 # RECONSTRUCTION_TIME_S).
 PAPER_ROW_OF = {"dualdiff3d-plain": "3DGS", "dualdiff3d-difix": "DIFIX3D", "dualdiff3d": "DualDiff3D"}
 """The benchmark methods that are rows of the paper's LLFF table, and those rows' names there."""
+SPREAD_NOTE = ("± is half the range over the seeds, (max − min) / 2, none for one seed; not a standard deviation: "
+               "1–3 seeds are too few for one")
+"""The caption line of every table with a ± (the module docstring says why this spread)."""
 OVERHEAD_GOAL = 1.3
 """This project's goal for DualDiff3D's wall time over plain 3DGS (the paper's is 10m40s / 6m29s = 1.65x)."""
 METRICS = (("psnr", "PSNR↑", 2), ("ssim", "SSIM↑", 4), ("lpips", "LPIPS↓", 4))
@@ -107,10 +116,11 @@ VALIDATION_LABELS = {"held-out": "held-out real views (not train, not test)", "t
 # ------------------------------------------------------------------------------------------------------ statistics
 @dataclass
 class Cell:
-    """One method at one view count: metric means over the common scenes, then mean and std over seeds."""
+    """One method at one view count: metric means over the common scenes, then their mean and spread over seeds."""
 
     mean: Dict[str, float]
-    std: Dict[str, Optional[float]]
+    spread: Dict[str, Optional[float]]
+    """Half the range over the seeds (None for one seed): the report's one spread."""
     scenes: List[str]
     seeds: List[int]
     iterations: List[int]
@@ -133,7 +143,7 @@ def aggregate(records: Sequence[Mapping[str, Any]], methods: Sequence[str], view
                     for k, _, _ in METRICS}
         cells[m] = Cell(
             mean={k: statistics.fmean(v) for k, v in per_seed.items()},
-            std={k: (statistics.stdev(v) if len(v) > 1 else None) for k, v in per_seed.items()},
+            spread={k: half_range(v) for k, v in per_seed.items()},
             scenes=sorted({r["scene"] for r in mine}),
             seeds=seeds,
             iterations=sorted({r["iterations"] for r in mine}),
@@ -142,11 +152,21 @@ def aggregate(records: Sequence[Mapping[str, Any]], methods: Sequence[str], view
     return cells
 
 
-def _fmt(value: Optional[float], digits: int, std: Optional[float] = None) -> str:
+def half_range(values: Sequence[float]) -> Optional[float]:
+    """The report's one spread: half the range of `values` (one cell's seeds); None for fewer than two."""
+    return (max(values) - min(values)) / 2 if len(values) > 1 else None
+
+
+def _fmt(value: Optional[float], digits: int, spread: Optional[float] = None) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
     text = f"{value:.{digits}f}"
-    return f"{text} ± {std:.{digits}f}" if std is not None else text
+    return f"{text} ± {spread:.{digits}f}" if spread is not None else text
+
+
+def _spread(values: Sequence[float], digits: int) -> str:
+    """mean ± half the range (over seeds), or the single value."""
+    return _fmt(statistics.fmean(values), digits, half_range(values)) if values else "–"
 
 
 def _first_line(text: Optional[str]) -> str:
@@ -184,7 +204,7 @@ def main_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
         for v in views:
             cell = cells[v].get(m)
             for k, _, d in METRICS:
-                row.append(_fmt(cell.mean[k], d, cell.std[k]) + ("" if cell.comparable else " †") if cell else "–")
+                row.append(_fmt(cell.mean[k], d, cell.spread[k]) + ("" if cell.comparable else " †") if cell else "–")
         lines.append("| " + " | ".join(row) + " |")
     for name in paper.LLFF_RESULTS:
         row = [f"*{name} (paper, reported)*"]
@@ -204,28 +224,13 @@ def main_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
             notes.append(f"{v} views, {label_of(m, records)}: {len(cell.scenes)} scene(s) ({', '.join(cell.scenes)}) × "
                          f"{len(cell.seeds)} seed(s), {'/'.join(str(i) for i in cell.iterations)} iterations")
     text = "\n".join(lines)
+    if any(c.spread[k] is not None for cs in cells.values() for c in cs.values() for k, _, _ in METRICS):
+        notes.append(SPREAD_NOTE)
     if notes:
         text += "\n\n" + "\n".join(f"- {n}" for n in notes)
     if any(not c.comparable for cs in cells.values() for c in cs.values()):
         text += "\n- †: the methods of this view count share no (scene, seed); each is averaged over its own runs"
     return text
-
-
-def per_scene_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str:
-    present = [m for m in methods if any(r["method"] == m for r in records)]
-    columns = [f"{label_of(m, records)} {name}" for m in present for _, name, _ in METRICS]
-    head = "| Scene | Views | " + " | ".join(columns) + " |"
-    lines = [head, "|" + "---|" * (2 + 3 * len(present))]
-    for scene in sorted({r["scene"] for r in records}):
-        for v in sorted({r["views"] for r in records if r["scene"] == scene}):
-            rows = [r for r in records if r["scene"] == scene and r["views"] == v]
-            cells = aggregate(rows, present, v)
-            row = [scene, str(v)]
-            for m in present:
-                cell = cells.get(m)
-                row += [_fmt(cell.mean[k], d, cell.std[k]) if cell else "–" for k, _, d in METRICS]
-            lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines)
 
 
 def cost_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MAIN_METHODS) -> str:
@@ -267,16 +272,6 @@ def cost_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str] = MA
     )
 
 
-def _spread(values: Sequence[float], digits: int) -> str:
-    """mean ± half the range (over seeds), or the single value."""
-    if not values:
-        return "–"
-    mean = statistics.fmean(values)
-    if len(values) == 1:
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {(max(values) - min(values)) / 2:.{digits}f}"
-
-
 def _validation_of(rows: Sequence[Mapping[str, Any]]) -> str:
     kinds = sorted({r.get("validation_views") for r in rows if r.get("validation_views")})
     return ", ".join(kinds) if kinds else "none (real views only)"
@@ -303,7 +298,7 @@ def rows_table(records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> 
             ", ".join(guards) if guards else "–",
         ]) + " |")
     return "\n".join(lines) + (
-        "\n\n- ± is half the range over the seeds listed. Validation views: the real views the RRO loop's rollback "
+        f"\n\n- {SPREAD_NOTE}. Validation views: the real views the RRO loop's rollback "
         "and final guard validate on (" + "; ".join(f"{k}: {v}" for k, v in VALIDATION_LABELS.items()) + "); the "
         "rows without RRO see only the training views. Final guard kept: final = the last scene, best = an earlier, "
         "better-validating scene (RROConfig.final_guard); one entry per seed. Rows with other seed sets are not "
@@ -330,7 +325,7 @@ def base_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
                 f"{sum(below)} of {len(below)} seeds" if any(below) else "no",
             ]) + " |")
     return "\n".join(lines) + ("\n\n- Δ = method − base on the test views, paired by seed (same scene, seed, schedule); "
-                               "a positive Δ LPIPS is worse.") if found else None
+                               f"a positive Δ LPIPS is worse. {SPREAD_NOTE} (here: of the paired Δ).") if found else None
 
 
 def ablation_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
@@ -351,13 +346,15 @@ def ablation_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
             theirs = [f"*({variant}) paper, reported*", "✓" if psf else "", "✓" if cdw else ""]
             for refiner in ("dualdiff", "difix"):
                 cell = cells[v].get(group[refiner].preset)
-                ours += [_fmt(cell.mean[k], d, cell.std[k]) if cell else "–" for k, _, d in METRICS]
+                ours += [_fmt(cell.mean[k], d, cell.spread[k]) if cell else "–" for k, _, d in METRICS]
                 reported = paper.ABLATION_RESULTS[(variant, refiner)] if v == 3 else None
                 theirs += [f"*{reported[i]:.{d}f}*" if reported else "–" for i, (_, _, d) in enumerate(METRICS)]
             lines.append("| " + " | ".join(ours) + " |")
             lines.append("| " + " | ".join(theirs) + " |")
         lines.append("")
-    return "\n".join(lines).rstrip() + "\n\nThe paper also reports FID, which this harness does not compute."
+    spread = any(c.spread[k] is not None for cs in cells.values() for c in cs.values() for k, _, _ in METRICS)
+    return "\n".join(lines).rstrip() + ("\n\n- " + SPREAD_NOTE if spread else "") + (
+        "\n\nThe paper also reports FID, which this harness does not compute.")
 
 
 def summary_table(records: Sequence[Mapping[str, Any]]) -> str:
@@ -387,7 +384,7 @@ def plot_psnr_vs_views(records: Sequence[Mapping[str, Any]], path: Path, methods
             if cell:
                 xs.append(v)
                 ys.append(cell.mean["psnr"])
-                es.append(cell.std["psnr"] or 0.0)
+                es.append(cell.spread["psnr"] or 0.0)
         colour = COLOURS.get(m)
         if xs:
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=colour, label=f"{label_of(m, records)} (ours)")
@@ -400,7 +397,8 @@ def plot_psnr_vs_views(records: Sequence[Mapping[str, Any]], path: Path, methods
     ax.set_ylabel("test PSNR (dB)")
     ax.set_xticks(sorted(set(views) | set(PAPER_VIEWS)))
     scenes = sorted({r["scene"] for r in records if r["method"] in methods})
-    ax.set_title(f"LLFF: ours on {', '.join(scenes)}; paper: mean of 8 scenes", fontsize=9)
+    ax.set_title(f"LLFF: ours on {', '.join(scenes)} (error bars: half the range over seeds); paper: mean of 8 "
+                 "scenes", fontsize=8)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return save_figure(fig, path)
