@@ -183,7 +183,7 @@ def test_the_refiner_package_knows_nothing_of_nerfstudio():
 
 
 # Exceptions used as control flow, not errors (never shown to a user).
-CONTROL_FLOW = {f"{PACKAGE}.jobs.benchmarks.sparse_view.Deadline"}
+CONTROL_FLOW = {f"{PACKAGE}.jobs.benchmarks.supervise.Deadline"}
 
 
 def test_every_package_error_derives_from_the_one_root():

@@ -17,13 +17,14 @@ from PIL import Image
 from dualdiff3d_ns import paper
 from dualdiff3d_ns.jobs.benchmarks import report
 from dualdiff3d_ns.jobs.benchmarks import schema
-from dualdiff3d_ns.jobs.benchmarks import sparse_view as sv
+from dualdiff3d_ns.jobs.benchmarks.bundle import write_bundle
+from dualdiff3d_ns.jobs.benchmarks.plan import resolve_method
 
 
 def _record(scene, views, method, seed, psnr, wall=100.0, refine=None, images=None, **kw):
     record = {
         "schema": schema.SCHEMA_VERSION, "run_id": f"{scene}-{views}v-{method}-s{seed}", "status": "ok", "scene": scene,
-        "views": views, "method": method, "label": sv.resolve_method(method).label, "seed": seed, "iterations": 1000,
+        "views": views, "method": method, "label": resolve_method(method).label, "seed": seed, "iterations": 1000,
         "schedule": {}, "overrides": {}, "config_hash": "0000aaaa", "git_commit": "c" * 40, "card": "NVIDIA H100",
         "finished_at": "2026-01-02T03:04:05+00:00", "split": {"train": [1, 4, 7], "test": [0, 8]},
         "metrics": {"psnr": psnr, "ssim": psnr / 40, "lpips": 1 - psnr / 40}, "wall_s": wall, "train_s": wall - 5,
@@ -123,7 +124,7 @@ def test_report_renders_table_plot_and_grids_from_results_or_a_bundle(tmp_path):
     grid = np.asarray(Image.open(out.parent / "results" / "grid-gpu-fern.png").convert("RGB")).reshape(-1, 3)
     assert ((grid[:, 0] == 200) & (grid[:, 1] == 10) & (grid[:, 2] == 10)).sum() > 50
 
-    bundle = sv.bundle(results, tmp_path / "bundle.tar")
+    bundle = write_bundle(results, tmp_path / "bundle.tar")
     with tarfile.open(bundle) as tar:
         assert "results.jsonl" in tar.getnames() and any(n.startswith("results-images/") for n in tar.getnames())
     from_bundle = report.load_inputs([bundle])
@@ -133,11 +134,12 @@ def test_report_renders_table_plot_and_grids_from_results_or_a_bundle(tmp_path):
 
 
 def test_the_report_reads_records_without_importing_the_harness():
-    """report and sparse_view share schema.py; the report alone does not load the harness (no import cycle)."""
+    """The harness and the report share schema.py; the report alone loads no module of the harness."""
+    harness = ("sparse_view", "plan", "scales", "triage", "supervise", "events", "records", "bundle")
     code = ("import sys, dualdiff3d_ns.jobs.benchmarks.report; "
-            "print('dualdiff3d_ns.jobs.benchmarks.sparse_view' in sys.modules)")
+            f"print([m for m in {harness!r} if 'dualdiff3d_ns.jobs.benchmarks.' + m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "[]"
 
 
 def test_cpu_and_gpu_figures_get_their_own_sections_and_rows_name_their_validation_views(tmp_path):
