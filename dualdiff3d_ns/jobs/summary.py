@@ -53,6 +53,10 @@ def summary_lines(metrics: Dict[str, Any], rro: Optional[Dict[str, Any]]) -> str
             f"; final guard kept the {'last scene' if guard['kept'] == 'final' else 'scene of step ' + str(guard['best_step'])}"
             f" ({guard.get('final_score', guard.get('final_psnr')):.2f} vs best "
             f"{guard.get('best_score', guard.get('best_psnr')):.2f} (validation score) on {guard['views']} views)")
+        twin = (guard or {}).get("plain_twin") or {}
+        if twin.get("kept") == "plain twin":  # the run ends as its plain twin: say so, the loop's scene was dropped
+            kept = (f"; final guard kept the plain twin (validation score {twin['twin_score']:.2f} vs the loop's "
+                    f"{twin['rro_score']:.2f} on {guard['views']} views): this run ends as plain 3DGS")
         text += (f"\nRRO: {rro['rounds']} rounds, {rro['accepted_views']} pseudo-views accepted / "
                  f"{rro['rejected_views']} rejected, {rro['rollbacks']} rollbacks{kept}")
     return text

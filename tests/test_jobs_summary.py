@@ -1,0 +1,24 @@
+"""The summary picture's title says what the final guard kept, the plain twin included."""
+
+import json
+from pathlib import Path
+
+from dualdiff3d_ns.jobs.summary import summary_lines
+
+METRICS = {"psnr": 37.85, "ssim": 0.986, "lpips": 0.004}
+DEMO = Path(__file__).resolve().parents[1] / "docs" / "experiments" / "2026-12-21-sample-demo-rro_summary.json"
+
+
+def test_a_run_that_ends_as_its_plain_twin_says_so():
+    rro = json.loads(DEMO.read_text())  # the committed demo run: the twin won 37.60 to 33.98
+    title = summary_lines(METRICS, rro)
+    assert "final guard kept the plain twin (validation score 37.60 vs the loop's 33.98" in title
+    assert "ends as plain 3DGS" in title and "last scene" not in title
+
+
+def test_a_run_that_keeps_the_loop_names_the_scene():
+    rro = {"rounds": 3, "accepted_views": 4, "rejected_views": 2, "rollbacks": 1,
+           "final_guard": {"kept": "best", "best_step": 120, "final_score": 20.0, "best_score": 21.5, "views": "held-out",
+                           "plain_twin": {"kept": "rro", "twin_score": 19.0, "rro_score": 21.5}}}
+    title = summary_lines(METRICS, rro)
+    assert "final guard kept the scene of step 120 (20.00 vs best 21.50" in title and "twin" not in title
