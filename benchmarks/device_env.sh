@@ -7,5 +7,10 @@ ls .whl/dualdiff3d_ns-*.whl >/dev/null 2>&1 || python3 -m pip install -q --no-in
   --no-compile --target /tmp/site . || return 1
 export PYTHONPATH=$PWD:/tmp/site PATH=/tmp/site/bin:$PATH TORCH_HOME=$PWD/.whl/torch_home \
   TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 PYTHONUNBUFFERED=1
+# REFINER=1 of device_prep.sh: the packed LPIPS backbones, restored to float32 npz files for DUALDIFF3D_WEIGHTS_DIR.
+if [ -d .whl/backbones ]; then
+  python3 benchmarks/device_pack.py unpack --src .whl --weights-dir /tmp/weights || return 1
+  export DUALDIFF3D_WEIGHTS_DIR=/tmp/weights
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import torch, gsplat, nerfstudio; from dualdiff3d_ns.rasterize import gsplat_available; print('torch', torch.__version__, 'gsplat', gsplat.__version__, 'gsplat CUDA', gsplat_available())"
