@@ -49,6 +49,7 @@ import tarfile
 import time
 import traceback
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Union
 
@@ -273,7 +274,8 @@ def _triplets(args: argparse.Namespace, scene: Path, out: Path, views: List[int]
     """dualdiff3d-make-triplets of one scene (plain 3DGS on gsplat; --tiny: the torch rasterizer)."""
     return _cli(MAKE_TRIPLETS, TripletsConfig(
         scenes=[scene], out_dir=out, view_counts=views, iterations=iterations, downscale_factor=downscale,
-        rasterizer_backend="torch" if args.tiny else "gsplat", model_overrides={k: str(v) for k, v in overrides.items()},
+        rasterizer_backend="torch" if args.tiny else "gsplat",
+        model_overrides={k: str(v) for k, v in overrides.items()},
         **fields))
 
 
@@ -419,7 +421,8 @@ def refiner_loso_step(args: argparse.Namespace, results: Path, scratch: Path) ->
         for h in held_out:
             refs = {"autoencoder": scratch / "ae" / "final"}
             for m in modes:
-                refs.update({f"{m}-{step}": path for step, path in complete_checkpoints(scratch / f"r-{h}-{m}").items()})
+                done = complete_checkpoints(scratch / f"r-{h}-{m}")
+                refs.update({f"{m}-{step}": path for step, path in done.items()})
             cmds[h] = _evaluate(args, scratch / f"fold-{h}", refs, results, f"loso_{h}")
         return cmds
 
@@ -448,8 +451,7 @@ def adaptation_step(args: argparse.Namespace, results: Path, scratch: Path) -> S
     base = scratch / "ae" / "final"
     for size in adapt_sizes(tiny):
         tags = {s: size.tag + s for s in scenes}
-        loo = {f"{tags[s]}-loo": scratch / f"{tags[s]}-loo" for s in scenes}
-        held = {f"{tags[s]}-eval": scratch / f"{tags[s]}-eval" for s in scenes}
+        folders = {f"{tags[s]}-{kind}": scratch / f"{tags[s]}-{kind}" for s in scenes for kind in ("loo", "eval")}
 
         def triplets(size=size, tags=tags) -> Dict[str, Argv]:
             cmds = {}
@@ -474,7 +476,8 @@ def adaptation_step(args: argparse.Namespace, results: Path, scratch: Path) -> S
             cmds = {}
             for s in scenes:
                 refs = {"autoencoder": base}
-                refs.update({f"dualdiff-{k}": p for k, p in complete_checkpoints(scratch / f"res-{tags[s]}-dualdiff").items()})
+                dualdiff = complete_checkpoints(scratch / f"res-{tags[s]}-dualdiff")
+                refs.update({f"dualdiff-{k}": p for k, p in dualdiff.items()})
                 difix = complete_checkpoints(scratch / f"res-{tags[s]}-difix")
                 if difix:
                     refs[f"difix-{max(difix)}"] = difix[max(difix)]
@@ -482,7 +485,7 @@ def adaptation_step(args: argparse.Namespace, results: Path, scratch: Path) -> S
             return cmds
 
         first = scene_names[0]
-        stages.append(Stage(f"{size.tag}triplets", triplets, after=lambda f={**loo, **held}: _copy_manifests(f, results)))
+        stages.append(Stage(f"{size.tag}triplets", triplets, after=partial(_copy_manifests, folders, results)))
         if size.tag:  # the GPU size: DualDiff on both scenes side by side
             stages.append(Stage(f"{size.tag}adapt", adapt([(s, "dualdiff") for s in scenes])))
         else:  # the recipe's timing: fern's DualDiff fine-tuning alone on the GPU, then the rest side by side
