@@ -24,6 +24,7 @@ import tyro
 
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.paper import REFINER_TRAIN_STEPS, RefinerMode
+from dualdiff3d_ns.seeding import derive_seed
 from dualdiff3d_ns.torch_utils import default_device
 from .. import DualDiffConfig, build_refiner, load_refiner, save_refiner
 from ..model import DualDiffRefiner
@@ -185,14 +186,6 @@ def trainable_parameters(refiner: DualDiffRefiner, train_vae_base: bool,
     return params
 
 
-def _stream_seed(seed: int, step: int, sample: int, stream: int) -> int:
-    """A seed that depends only on its arguments (Python's hash() of strings differs between processes).
-
-    `sample` is the position in the global batch, never the rank, so the draws do not depend on the world size.
-    """
-    return (((seed * 1_000_003 + step) * 1_000_003 + sample) * 4 + stream) % 2**63
-
-
 def find_latest_checkpoint(output_dir: Path) -> Optional[Path]:
     folders = sorted((Path(output_dir) / "checkpoints").glob("step-*"))
     folders = [f for f in folders if (f / STATE_FILE).is_file() and (f / REFINER_DIR).is_dir()]
@@ -316,7 +309,7 @@ class RefinerTrainer:
         out: Dict[str, List[torch.Tensor]] = {"rendered": [], "target": [], "reference": []}
         for pos in self._rank_positions():
             item = self.dataset[indices[pos]]
-            gen = torch.Generator().manual_seed(_stream_seed(self.config.seed, step, pos, 0))
+            gen = torch.Generator().manual_seed(derive_seed(self.config.seed, step, pos, 0))
             h, w = item["rendered"].shape[-2:]
             top = int(torch.randint(0, h - self.crop + 1, (1,), generator=gen))
             left = int(torch.randint(0, w - self.crop + 1, (1,), generator=gen))
@@ -359,10 +352,10 @@ class RefinerTrainer:
         batch = self._batch(self.step)
         # One noise generator per sample (a list: diffusers' randn_tensor draws row i from generator i), consumed
         # by the posterior sample and then the forward noise of that sample alone.
-        noise_gens = [torch.Generator(device=self.device).manual_seed(_stream_seed(cfg.seed, self.step, pos, 1))
+        noise_gens = [torch.Generator(device=self.device).manual_seed(derive_seed(cfg.seed, self.step, pos, 1))
                       for pos in self._rank_positions()]
         # The Gram loss crops the whole batch at one place: one draw per step (stream 2), the same on every rank.
-        loss_gen = torch.Generator().manual_seed(_stream_seed(cfg.seed, self.step, 0, 2))
+        loss_gen = torch.Generator().manual_seed(derive_seed(cfg.seed, self.step, 0, 2))
         self.module.train()
         if cfg.stage == "autoencoder":
             # Ground truth at even global positions, renders at odd ones: the encoder must serve both.
@@ -423,7 +416,7 @@ class RefinerTrainer:
         strength. Every rank computes it on the same images (no communication needed). Returns the factor.
         """
         refiner = self.refiner
-        gen = torch.Generator(device=self.device).manual_seed(_stream_seed(self.config.seed, self.step, 0, 3))
+        gen = torch.Generator(device=self.device).manual_seed(derive_seed(self.config.seed, self.step, 0, 3))
         latents = []
         for i in range(min(max_items, len(self.dataset))):
             image = self.dataset[i]["target"]
