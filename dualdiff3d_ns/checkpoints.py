@@ -19,6 +19,13 @@ CHECKPOINT_NAME = re.compile(r"step-(\d+)\.ckpt")
 CHECKPOINT_KEYS = ("step", "pipeline", "optimizers", "scalers")
 """What a nerfstudio checkpoint holds (Trainer.save_checkpoint)."""
 
+
+
+def checkpoint_file_name(step: int) -> str:
+    """The file name nerfstudio's Trainer.save_checkpoint gives step `step` (``step-000000300.ckpt``)."""
+    return f"step-{int(step):09d}.ckpt"
+
+
 class CheckpointError(DualDiff3DError, ValueError):
     """--load-dir / --load-checkpoint names no usable checkpoint; the message names the file."""
 
@@ -40,7 +47,7 @@ def checkpoint_path(load_dir: Path, load_step: Any) -> Path:
     if not steps:
         raise CheckpointError(f"--load-dir {load_dir}: no step-NNNNNNNNN.ckpt checkpoint in it")
     step = steps[-1] if load_step is None else int(load_step)
-    path = load_dir / f"step-{step:09d}.ckpt"
+    path = load_dir / checkpoint_file_name(step)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint (steps there: {', '.join(map(str, steps[-5:]))})")
     return path

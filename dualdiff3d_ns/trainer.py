@@ -45,7 +45,7 @@ from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils import comms
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
+from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_file_name, checkpoint_path, read_checkpoint
 from dualdiff3d_ns.errors import DualDiff3DError, first_line, one_line_errors, report_error
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.paths import cannot_write
@@ -253,7 +253,7 @@ class DualDiff3DTrainer(Trainer):
                 if self._stop_signal is not None:  # stopped during the final guard: its result was saved
                     self._ignore_stop_signals()
                     raise TrainingInterrupted(f"{self._stop_signal} after the last step: saved "
-                                              f"{self.checkpoint_dir / f'step-{self.step:09d}.ckpt'}")
+                                              f"{self.checkpoint_dir / checkpoint_file_name(self.step)}")
         except BaseException:
             if self._start_guard is not None:  # the first iteration did not finish: undo the start
                 self._undo_start()
@@ -279,7 +279,7 @@ class DualDiff3DTrainer(Trainer):
         if getattr(loop, "checkpoint_request", None) and step - 1 >= self._start_step:
             self.save_checkpoint(step - 1)
             CONSOLE.print(f"[bold yellow][RRO] {loop.checkpoint_request}: saved "
-                          f"{self.checkpoint_dir / f'step-{step - 1:09d}.ckpt'}; training goes on")
+                          f"{self.checkpoint_dir / checkpoint_file_name(step - 1)}; training goes on")
             loop.checkpoint_request = None
         if getattr(self, "_stop_signal", None) is None:
             return
@@ -288,7 +288,7 @@ class DualDiff3DTrainer(Trainer):
         if last < self._start_step:
             raise TrainingInterrupted(f"{self._stop_signal} before the first iteration: no checkpoint written")
         self.save_checkpoint(last)
-        path = self.checkpoint_dir / f"step-{last:09d}.ckpt"
+        path = self.checkpoint_dir / checkpoint_file_name(last)
         raise TrainingInterrupted(
             f"{self._stop_signal} at step {step}: saved {path}; resume with the same command plus --load-dir "
             f"{self.checkpoint_dir} and --max-num-iterations set to the steps still to train"
@@ -324,7 +324,7 @@ class DualDiff3DTrainer(Trainer):
         # nerfstudio 1.1.5's Trainer.save_checkpoint (same file name and entries, same pruning of older ones) plus
         # RESUME_KEY, written to a temporary file first and renamed: a kill while saving leaves the last checkpoint.
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
+        path = self.checkpoint_dir / checkpoint_file_name(step)
         pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
         state = {
             "step": step,

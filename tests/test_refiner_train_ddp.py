@@ -28,7 +28,7 @@ import torch.multiprocessing as mp
 from safetensors.torch import load_file
 
 from dualdiff3d_ns.refiner.train import RefinerLossConfig, RefinerTrainConfig, RefinerTrainer
-from dualdiff3d_ns.refiner.train.trainer import DistInfo
+from dualdiff3d_ns.refiner.train.trainer import DistInfo, checkpoint_folder
 from dualdiff3d_ns.refiner.train.triplets import write_manifest, write_triplets_file
 
 pytestmark = pytest.mark.timeout(120)
@@ -191,7 +191,7 @@ def test_one_ddp_step_averages_the_ranks_gradients(runs, dtype):
 
 def test_rank0_checkpoint_after_n_steps_equals_the_single_process_one(runs):
     root, _, single = runs
-    ckpt = root / "ddp" / "fp64" / "checkpoints" / f"step-{STEPS:07d}"
+    ckpt = checkpoint_folder(root / "ddp" / "fp64", STEPS)
     state = torch.load(ckpt / "trainer_state.pt", weights_only=False)
     assert state["step"] == single.step == STEPS and state["param_names"] == list(single.params)
     saved = load_file(ckpt / "refiner" / "model.safetensors")

@@ -20,7 +20,7 @@ from dualdiff3d_ns.refiner.train import (
     refine_for_training,
     trainable_parameters,
 )
-from dualdiff3d_ns.refiner.train.trainer import main
+from dualdiff3d_ns.refiner.train.trainer import checkpoint_folder, find_latest_checkpoint, main
 from dualdiff3d_ns.refiner.train.triplets import write_manifest, write_triplets_file
 
 torch.set_num_threads(1)
@@ -111,8 +111,9 @@ def test_training_resumes_from_a_checkpoint_to_the_same_step_and_weights(triplet
 
     first = RefinerTrainer(_config(triplet_dir, tmp_path / "split", max_steps=2, steps_per_save=2))
     first.train()
-    checkpoint = tmp_path / "split" / "checkpoints" / "step-0000002"
-    assert (checkpoint / "trainer_state.pt").is_file()
+    checkpoint = checkpoint_folder(tmp_path / "split", 2)
+    assert checkpoint == tmp_path / "split" / "checkpoints" / "step-0000002"  # the names sort in step order
+    assert (checkpoint / "trainer_state.pt").is_file() and find_latest_checkpoint(tmp_path / "split") == checkpoint
     # The checkpoint's weights are an ordinary refiner checkpoint (save_refiner format).
     assert load_refiner(checkpoint / "refiner", device="cpu", merge_lora=False) is not None
 

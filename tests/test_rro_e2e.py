@@ -12,6 +12,7 @@ import pytest
 import torch
 import yaml
 
+from dualdiff3d_ns.checkpoints import checkpoint_file_name
 from tests.conftest import BIN, run_cli as run
 
 pytestmark = pytest.mark.slow
@@ -49,7 +50,7 @@ def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[
 
 
 def checkpoint(run_dir: Path, step: int) -> dict:
-    return torch.load(run_dir / "nerfstudio_models" / f"step-{step:09d}.ckpt", map_location="cpu", weights_only=False)
+    return torch.load(run_dir / "nerfstudio_models" / checkpoint_file_name(step), map_location="cpu", weights_only=False)
 
 
 @pytest.fixture(scope="module")

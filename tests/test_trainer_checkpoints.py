@@ -6,13 +6,29 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_path, read_checkpoint
+from dualdiff3d_ns.checkpoints import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    checkpoint_file_name,
+    checkpoint_path,
+    checkpoint_steps,
+    read_checkpoint,
+)
 
 
 def _ckpt(folder, step, **state):
-    path = folder / f"step-{step:09d}.ckpt"
+    path = folder / checkpoint_file_name(step)
     torch.save({"step": step, "pipeline": {}, "optimizers": {}, "scalers": {}, **state}, path)
     return path
+
+
+def test_checkpoint_file_names_are_nerfstudios_and_read_back_as_their_steps(tmp_path):
+    # nerfstudio's Trainer.save_checkpoint writes f"step-{step:09d}.ckpt"; --load-dir parses the same names.
+    assert checkpoint_file_name(300) == "step-000000300.ckpt"
+    assert CHECKPOINT_NAME.fullmatch(checkpoint_file_name(123456789)).group(1) == "123456789"
+    for step in (0, 7, 300, 60000):
+        (tmp_path / checkpoint_file_name(step)).touch()
+    assert checkpoint_steps(tmp_path) == [0, 7, 300, 60000]
 
 
 def test_the_latest_checkpoint_or_the_asked_step_is_loaded(tmp_path):

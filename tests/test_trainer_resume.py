@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 import torch
 
-from dualdiff3d_ns.checkpoints import read_checkpoint
+from dualdiff3d_ns.checkpoints import checkpoint_file_name, read_checkpoint
 from tests.conftest import BIN
 
 pytestmark = pytest.mark.slow
@@ -48,7 +48,7 @@ def _run(cmd: list, cwd: Path) -> None:
 
 def _final(out: Path) -> dict:
     ckpts = sorted((out / "sample" / "dualdiff3d" / "run" / "nerfstudio_models").glob("step-*.ckpt"))
-    assert ckpts and ckpts[-1].name == f"step-{ITERATIONS - 1:09d}.ckpt", ckpts
+    assert ckpts and ckpts[-1].name == checkpoint_file_name(ITERATIONS - 1), ckpts
     return read_checkpoint(ckpts[-1])  # torch's weights-only loader, as ns-train --load-dir reads it
 
 
@@ -88,7 +88,7 @@ def test_a_run_killed_in_the_rro_phase_resumes_to_the_uninterrupted_result(sampl
         proc.send_signal(signal.SIGKILL)  # no handler, no final checkpoint: only what was on disk survives
         proc.wait(timeout=60)
     saved = sorted(p.name for p in ckpt_dir.glob("step-*.ckpt"))
-    assert saved == [f"step-{3 * SAVE_EVERY:09d}.ckpt"] and not list(ckpt_dir.glob(".*partial")), saved
+    assert saved == [checkpoint_file_name(3 * SAVE_EVERY)] and not list(ckpt_dir.glob(".*partial")), saved
     last = 3 * SAVE_EVERY
     # nerfstudio trains --max-num-iterations MORE steps after the loaded one.
     _run(_command(sample_scene, killed, ITERATIONS - (last + 1), "--load-dir", str(ckpt_dir)), tmp_path)

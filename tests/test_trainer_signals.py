@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from dualdiff3d_ns.checkpoints import checkpoint_file_name
 from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, digest, run_cli
 
 pytestmark = pytest.mark.slow
@@ -55,7 +56,7 @@ def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(s
     run_cli(cmd[:-len(FLAGS) - len(DATA)][:-2] + ["--max-num-iterations", "3", "--load-dir", str(path.parent),
                                                   *FLAGS, *DATA], timeout=600, cwd=tmp_path)
     final = sorted(path.parent.glob("step-*.ckpt"))[-1]
-    assert final.name == f"step-{saved + 3:09d}.ckpt"
+    assert final.name == checkpoint_file_name(saved + 3)
 
 
 def _start(cmd, log: Path, cwd: Path, **env: str) -> subprocess.Popen:

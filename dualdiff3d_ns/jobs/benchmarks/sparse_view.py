@@ -696,8 +696,9 @@ def training_state(run_dir: Path, last: int) -> Tuple[str, Optional[int]]:
     """("done", None) when the run dir holds the checkpoint of the last iteration, ("resume", step) when it holds an
     earlier readable one (truncated checkpoints of a killed command are deleted), else ("fresh", None)."""
     steps = checkpoint_steps(run_dir)
-    while steps and steps[-1] != last and not _loadable(run_dir / "nerfstudio_models" / f"step-{steps[-1]:09d}.ckpt"):
-        (run_dir / "nerfstudio_models" / f"step-{steps[-1]:09d}.ckpt").unlink()
+    while steps and steps[-1] != last and not _loadable(
+            run_dir / "nerfstudio_models" / checkpoints.checkpoint_file_name(steps[-1])):
+        (run_dir / "nerfstudio_models" / checkpoints.checkpoint_file_name(steps[-1])).unlink()
         steps = steps[:-1]
     if steps and steps[-1] == last and (run_dir / "config.yml").is_file():
         return "done", None

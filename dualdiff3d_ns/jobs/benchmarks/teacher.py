@@ -164,7 +164,7 @@ def load_teacher_model(config_path: Path, device: Union[torch.device, str]):
     steps = checkpoints.checkpoint_steps(models)
     if not steps:
         raise TeacherError(f"{models}: the teacher run has no checkpoint")
-    state = checkpoints.read_checkpoint(models / f"step-{steps[-1]:09d}.ckpt")
+    state = checkpoints.read_checkpoint(models / checkpoints.checkpoint_file_name(steps[-1]))
     pipeline = config.pipeline.setup(device=device, test_mode="inference")
     pipeline.load_pipeline(state["pipeline"], steps[-1])
     pipeline.eval()

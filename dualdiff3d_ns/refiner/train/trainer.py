@@ -34,6 +34,14 @@ from .triplets import TripletDataset, TripletsError
 
 STATE_FILE = "trainer_state.pt"
 REFINER_DIR = "refiner"
+CHECKPOINTS_DIR = "checkpoints"
+"""Folder of a run's checkpoints, one checkpoint_folder per saved step."""
+
+
+def checkpoint_folder(output_dir: Path, step: int) -> Path:
+    """The checkpoint of step `step` in a refiner training run: ``checkpoints/step-0000250/`` holding refiner/ (the
+    weights, save_refiner format) and trainer_state.pt (written last: it marks a complete checkpoint)."""
+    return Path(output_dir) / CHECKPOINTS_DIR / f"step-{int(step):07d}"
 
 
 class TrainConfigError(DualDiff3DError, ValueError):
@@ -187,7 +195,7 @@ def trainable_parameters(refiner: DualDiffRefiner, train_vae_base: bool,
 
 
 def find_latest_checkpoint(output_dir: Path) -> Optional[Path]:
-    folders = sorted((Path(output_dir) / "checkpoints").glob("step-*"))
+    folders = sorted((Path(output_dir) / CHECKPOINTS_DIR).glob("step-*"))
     folders = [f for f in folders if (f / STATE_FILE).is_file() and (f / REFINER_DIR).is_dir()]
     return folders[-1] if folders else None
 
@@ -459,7 +467,7 @@ class RefinerTrainer:
         """Rank 0 writes checkpoints/step-N/: refiner/ (save_refiner format) + trainer_state.pt (optimizer, step)."""
         if not self.dist.is_main:
             return None
-        folder = Path(self.config.output_dir) / "checkpoints" / f"step-{self.step:07d}"
+        folder = checkpoint_folder(self.config.output_dir, self.step)
         save_refiner(self.refiner, folder / REFINER_DIR)
         state = {"step": self.step, "optimizer": self.optimizer.state_dict(), "param_names": list(self.params),
                  "config": json.loads(json.dumps(dataclasses.asdict(self.config), default=str))}
