@@ -15,8 +15,6 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Dict, Union
 
-import yaml
-
 from nerfstudio.configs.base_config import MachineConfig, ViewerConfig
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
@@ -29,7 +27,7 @@ from dualdiff3d_ns.config_fields import ConfigFieldError, set_field
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.model import DualDiff3DModelConfig
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, TOTAL_ITERATIONS
-from dualdiff3d_ns.presets import PresetError, preset_path
+from dualdiff3d_ns.presets import PresetError, list_presets, read_preset
 from dualdiff3d_ns.rro.datamanager import RRODatamanagerConfig
 from dualdiff3d_ns.torch_utils import default_device
 from dualdiff3d_ns.trainer import DualDiff3DTrainerConfig
@@ -109,10 +107,9 @@ def apply_overrides(config: Any, overrides: Dict[str, Any], source: str = "overr
 
 
 def load_preset(name_or_path: Union[str, Path]) -> TrainerConfig:
-    """A fresh TrainerConfig: the preset's base ``method`` with its ``overrides`` applied."""
-    path = preset_path(name_or_path)
-    spec = yaml.safe_load(path.read_text()) or {}
-    if "method" not in spec:
-        raise PresetError(f"{path}: missing 'method' (dualdiff3d or dualdiff3d-plain)")
-    config = build_trainer_config(spec["method"])
-    return apply_overrides(config, spec.get("overrides") or {}, source=str(path))
+    """A fresh TrainerConfig: the preset's base ``method`` with its ``overrides`` (a base preset's first) applied."""
+    preset = read_preset(name_or_path)
+    if preset.method is None:
+        raise PresetError(f"{preset.path}: the recipe of {preset.job} (a job preset), not a training preset; "
+                          f"training presets: {', '.join(list_presets())}")
+    return apply_overrides(build_trainer_config(preset.method), preset.overrides, source=str(preset.path))

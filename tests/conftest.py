@@ -13,11 +13,15 @@ from typing import List
 
 import pytest
 
+from dualdiff3d_ns.presets import cli_flags, preset_overrides
+
 REPO = Path(__file__).resolve().parents[1]
 PROGRESS_ROW = re.compile(r"^\s*(\d+) \(\d+\.\d+%\)", re.MULTILINE)
 """nerfstudio's progress rows (step, percent done): printed from the first iteration on."""
 BIN = Path(sys.executable).parent  # the console scripts of this environment (ns-train, dualdiff3d-sample, ...)
 SHARED = REPO.parent / "shared"
+SAMPLE_SCENE_DATA = ["llff-data", *cli_flags(preset_overrides("sample-scene"), under="pipeline.datamanager.dataparser")]
+"""ns-train's dataparser arguments for the sample scene, the sample-scene preset's (its size, its 6 training views)."""
 
 # A private TORCH_HOME so tests prove the offline seeding works from nothing, and never touch the user's cache.
 # Set at import time: subprocesses (ns-train, ns-eval) inherit it.

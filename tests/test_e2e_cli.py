@@ -17,26 +17,19 @@ import numpy as np
 import pytest
 import torch
 
+from dualdiff3d_ns.presets import cli_flags, preset_overrides
 from tests.conftest import BIN, run_cli as run, shared_path
 
 pytestmark = pytest.mark.slow
 
 TRAIN_ITERS = 300
-# The sample scene is 160x120: train at full resolution with the torch rasterizer, densify early.
-SAMPLE_FLAGS = [
-    "--pipeline.model.rasterizer-backend", "torch",
-    "--pipeline.model.num-downscales", "0",
-    "--pipeline.model.num-random", "4000",
-    "--pipeline.model.warmup-length", "100",
-    "--pipeline.model.refine-every", "50",
-    "--pipeline.model.sh-degree-interval", "100",
-    "--pipeline.model.stop-split-at", "250",
-    "--optimizers.means.scheduler.max-steps", str(TRAIN_ITERS),
-    "--steps-per-eval-all-images", "100000",
-]
+# The sample scene is 160x120: the sample-scene preset's 3DGS (full resolution, the torch rasterizer, early
+# densification); the plain runs decay the means' learning rate over all their iterations.
+SAMPLE_FLAGS = [*cli_flags(preset_overrides("sample-scene", under="pipeline.model")),
+                "--optimizers.means.scheduler.max-steps", str(TRAIN_ITERS), "--steps-per-eval-all-images", "100000"]
 
 
-SAMPLE_SPLIT = ["--downscale-factor", "1", "--split.num-train-views", "6"]  # images/ is already 160x120
+SAMPLE_SPLIT = cli_flags(preset_overrides("sample-scene"), under="pipeline.datamanager.dataparser")  # after llff-data
 
 
 def ns_train(workdir: Path, data: Path, method: str, iters: int, timestamp: str, extra: List[str], split: List[str]) -> Path:

@@ -10,7 +10,7 @@ import pytest
 
 import dualdiff3d_ns
 from dualdiff3d_ns.method_configs import apply_overrides, build_trainer_config, load_preset
-from dualdiff3d_ns.presets import PresetError, list_presets
+from dualdiff3d_ns.presets import PresetError, cli_flags, list_presets, preset_overrides, read_preset
 from dualdiff3d_ns.presets import PRESET_DIR, preset_path
 
 
@@ -32,7 +32,9 @@ def test_presets_are_package_data_found_by_name_without_the_checkout(tmp_path, m
     """The presets are the package's own files (importlib.resources), not a folder beside an editable checkout."""
     shipped = importlib.resources.files(dualdiff3d_ns) / "configs"
     names = sorted(Path(entry.name).stem for entry in shipped.iterdir() if entry.name.endswith(".yaml"))
-    assert names == list_presets() and {"llff-3view", "sample-scene"} <= set(names)
+    assert names == list_presets("all") == sorted(list_presets() + list_presets("job"))
+    assert {"llff-3view", "sample-scene", "cpu-benchmark", "refiner-triplets"} <= set(list_presets())
+    assert list_presets("job") == ["adapt-refiner"]
     assert PRESET_DIR == Path(dualdiff3d_ns.__file__).resolve().parent / "configs"
     monkeypatch.chdir(tmp_path)  # found by name from any working directory
     assert preset_path("llff-3view") == PRESET_DIR / "llff-3view.yaml"
@@ -66,3 +68,48 @@ def test_an_override_of_the_wrong_kind_names_the_field():
         apply_overrides(config, {"pipeline.model.no_such_field": 1}, source="preset.yaml")
     apply_overrides(config, {"pipeline.model.init_opacity": 1, "data": "scene"})  # int for a float, str for a Path
     assert config.pipeline.model.init_opacity == 1.0 and isinstance(config.pipeline.model.init_opacity, float)
+
+
+def test_a_preset_named_as_method_is_its_base_and_its_own_overrides_win():
+    base, cpu = read_preset("refiner-triplets"), read_preset("cpu-benchmark")
+    assert cpu.method == base.method == "dualdiff3d-plain"
+    assert cpu.overrides == {**base.overrides, "pipeline.model.stop_split_at": 300,
+                             "pipeline.model.rasterizer_backend": "torch"}
+    assert base.overrides["pipeline.model.stop_split_at"] == 600  # the triplets densify to 600 of 800 iterations
+    config = load_preset("cpu-benchmark")
+    assert (config.pipeline.model.stop_split_at, config.pipeline.model.num_random) == (300, 3000)
+    assert preset_overrides("cpu-benchmark", under="pipeline.model") == cpu.overrides
+
+
+def test_presets_that_name_each_other_as_base_are_refused(tmp_path):
+    (tmp_path / "a.yaml").write_text(f"method: {tmp_path / 'b.yaml'}\noverrides: {{}}\n")
+    (tmp_path / "b.yaml").write_text(f"method: {tmp_path / 'a.yaml'}\noverrides: {{}}\n")
+    with pytest.raises(PresetError, match="its base presets name it again"):
+        load_preset(tmp_path / "a.yaml")
+
+
+def test_cli_flags_of_a_preset_give_ns_train_the_presets_config():
+    import tyro
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    overrides = preset_overrides("sample-scene")
+    dataparser = cli_flags(overrides, under="pipeline.datamanager.dataparser")
+    assert dataparser == ["--downscale-factor", "1", "--split.num-train-views", "6"]
+    rest = {k: v for k, v in overrides.items() if not k.startswith("pipeline.datamanager.dataparser.")}
+    parsed = tyro.cli(TrainerConfig, default=build_trainer_config("dualdiff3d"),
+                      args=[*cli_flags(rest), "llff-data", *dataparser])
+    assert parsed == load_preset("sample-scene")
+    assert cli_flags({"a.b_c": [24, 32], "d": True, "e": None}) == ["--a.b-c", "24", "32", "--d", "True", "--e", "None"]
+
+
+def test_a_job_preset_is_the_jobs_defaults_and_no_training_preset():
+    from dualdiff3d_ns.jobs.adapt_refiner import AdaptRefinerConfig
+
+    recipe = read_preset("adapt-refiner")
+    assert recipe.job == "dualdiff3d-adapt-refiner" and recipe.method is None
+    config = AdaptRefinerConfig()
+    assert (config.iterations, config.model_preset) == (800, "refiner-triplets")
+    assert (config.train.max_steps, config.train.lr, config.train.loss.lambda_gram) == (100, 1e-4, 0.02)
+    assert config.train.image_residual is None  # left to the base weights
+    with pytest.raises(PresetError, match="the recipe of dualdiff3d-adapt-refiner"):
+        load_preset("adapt-refiner")

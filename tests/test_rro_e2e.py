@@ -13,7 +13,7 @@ import torch
 import yaml
 
 from dualdiff3d_ns.checkpoints import checkpoint_file_name
-from tests.conftest import BIN, run_cli as run
+from tests.conftest import BIN, SAMPLE_SCENE_DATA, run_cli as run
 
 pytestmark = pytest.mark.slow
 
@@ -38,7 +38,7 @@ FLAGS = [
     "--pipeline.datamanager.rro.cdw.min-mean-confidence", "0.1",
     "--pipeline.datamanager.rro.cdw.min-kept-fraction", "0.1",
 ]
-DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+DATA = SAMPLE_SCENE_DATA
 
 
 def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[str]) -> Path:

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from dualdiff3d_ns.checkpoints import checkpoint_file_name, read_checkpoint
-from tests.conftest import BIN
+from tests.conftest import BIN, SAMPLE_SCENE_DATA
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +32,7 @@ FLAGS = ["--vis", "tensorboard", "--steps-per-save", str(SAVE_EVERY), "--steps-p
          f"{RRO}.psf.num-candidates", "2",
          # This early the default refiner's views keep 9-24% of their pixels: let CDW accept them so the pool fills.
          f"{RRO}.cdw.min-kept-fraction", "0.05", f"{RRO}.cdw.min-mean-confidence", "0.3"]
-DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+DATA = SAMPLE_SCENE_DATA
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": ""}
 
 

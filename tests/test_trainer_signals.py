@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from dualdiff3d_ns.checkpoints import checkpoint_file_name
-from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, digest, run_cli
+from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, SAMPLE_SCENE_DATA, digest, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +22,7 @@ FLAGS = ["--vis", "tensorboard", "--logging.steps-per-log", "1", "--steps-per-sa
          "--steps-per-eval-image", "100000", "--steps-per-eval-all-images", "100000",
          "--pipeline.datamanager.cache-images", "gpu", "--pipeline.model.rasterizer-backend", "torch",
          "--pipeline.model.num-downscales", "0", "--pipeline.model.num-random", "500"]
-DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+DATA = SAMPLE_SCENE_DATA
 
 
 def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(sample_scene, lpips_weights_dir,

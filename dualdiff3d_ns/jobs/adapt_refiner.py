@@ -10,7 +10,8 @@ refiner may be used by that scene's run:
     ns-train dualdiff3d --data data/fern --pipeline.datamanager.rro.refiner-weights outputs/fern-refiner/refiner/final
 
 The split must be the run's (same `--num-train-views`, same test_every), which the LLFF / Blender dataparsers give
-for the same scene folder. Measured effect and cost: docs/refiner.md ("Scene-adaptive fine-tuning").
+for the same scene folder. The defaults are the adapt-refiner preset (dualdiff3d_ns/configs/adapt-refiner.yaml);
+measured effect and cost: docs/refiner.md ("Scene-adaptive fine-tuning").
 """
 
 from __future__ import annotations
@@ -19,22 +20,29 @@ import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Any, Dict, List, Optional
 
 import tyro
 
+from dualdiff3d_ns.config_fields import set_field
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.make_triplets import TripletsConfig, make_triplets
+from dualdiff3d_ns.presets import preset_overrides
 from dualdiff3d_ns.refiner.loading import DEFAULT_WEIGHTS_DIR
 from dualdiff3d_ns.refiner.train.trainer import RefinerTrainConfig, RefinerTrainer, TrainConfigError
 
+RECIPE = "adapt-refiner"
+"""The job preset that holds this job's defaults (dualdiff3d_ns/configs/adapt-refiner.yaml)."""
 
-def _adaptation_recipe() -> RefinerTrainConfig:
-    # The recipe measured in docs/refiner.md: few steps at a fine-tuning rate, the skip convs faster (they start at
-    # zero), 64 px crops of the ~126x94 renders, Gram weight scaled to the crop (see RefinerLossConfig).
-    config = RefinerTrainConfig(lr=1e-4, skip_lr_scale=10.0, batch_size=8, crop_size=64, max_steps=100,
-                                steps_per_save=25, steps_per_image=0)
-    config.loss.lambda_gram = 0.02
+
+def _recipe(name: str) -> Any:
+    return preset_overrides(RECIPE)[name]
+
+
+def _recipe_train() -> RefinerTrainConfig:
+    config = RefinerTrainConfig()
+    for dotted, value in preset_overrides(RECIPE, under="train").items():
+        set_field(config, dotted.partition(".")[2], value)
     return config
 
 
@@ -50,15 +58,19 @@ class AdaptRefinerConfig:
     """Training views of the run the refiner is adapted for (its split: the sparse-view protocol's)."""
     base_weights: Optional[Path] = None
     """Refiner to start from (our checkpoint, a Difix folder / .pkl); None = the package's shipped default."""
-    iterations: int = 800
+    iterations: int = field(default_factory=lambda: _recipe("iterations"))
     """Iterations of each leave-one-out 3DGS (short: the renders only need the sparse-view artefacts)."""
     downscale_factor: Optional[int] = None
     """LLFF: read images_{d}/ (None: images_8/ if present, else images/)."""
     rasterizer_backend: str = "auto"
     """Backend of the leave-one-out runs: auto (gsplat on CUDA), gsplat or torch."""
+    model_preset: Optional[str] = field(default_factory=lambda: _recipe("model_preset"))
+    """Preset of the leave-one-out runs' 3DGS, as for make-triplets (refiner-triplets: the CPU recipe the adaptation
+    was measured with); None: dualdiff3d-plain's defaults."""
     model_overrides: Dict[str, str] = field(default_factory=dict)
-    """Dotted TrainerConfig overrides of the leave-one-out runs (values in YAML), as for make-triplets."""
-    train: RefinerTrainConfig = field(default_factory=_adaptation_recipe)
+    """Dotted TrainerConfig overrides of the leave-one-out runs after model_preset's (values in YAML), as for
+    make-triplets."""
+    train: RefinerTrainConfig = field(default_factory=_recipe_train)
     """Fine-tuning settings (its triplets, output_dir and init_weights are set by this job)."""
     seed: int = 0
     """Seed of the 3DGS runs and of the fine-tuning."""
@@ -72,7 +84,8 @@ def adapt_refiner(config: AdaptRefinerConfig) -> Path:
     triplets = TripletsConfig(scenes=[Path(config.scene)], out_dir=out_dir / "triplets",
                               view_counts=[config.num_train_views], iterations=config.iterations,
                               downscale_factor=config.downscale_factor, rasterizer_backend=config.rasterizer_backend,
-                              model_overrides=dict(config.model_overrides), seed=config.seed, leave_one_out=True)
+                              model_preset=config.model_preset, model_overrides=dict(config.model_overrides),
+                              seed=config.seed, leave_one_out=True)
     manifest = make_triplets(triplets)
     train = dataclasses.replace(config.train, triplets=manifest, output_dir=out_dir / "refiner", seed=config.seed,
                                 init_weights=config.base_weights or DEFAULT_WEIGHTS_DIR)

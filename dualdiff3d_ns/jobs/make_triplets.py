@@ -34,6 +34,7 @@ from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.geometry import closest_training_views
 from dualdiff3d_ns.method_configs import apply_overrides, build_trainer_config
 from dualdiff3d_ns.paper import TRIPLET_ITERATIONS, TRIPLET_VIEW_COUNTS
+from dualdiff3d_ns.presets import preset_overrides
 from dualdiff3d_ns.refiner.train.triplets import (
     ARRAYS,
     TripletsError,
@@ -71,8 +72,11 @@ class TripletsConfig:
     """LLFF: read images_{d}/ (None: images_8/ if present, else images/)."""
     rasterizer_backend: str = "auto"
     """`pipeline.model.rasterizer_backend`: auto (gsplat on CUDA), gsplat or torch."""
+    model_preset: Optional[str] = None
+    """Preset (a shipped name or a .yaml) whose overrides every run gets first, e.g. refiner-triplets (the refiner
+    data's CPU recipe, docs/refiner.md); None: dualdiff3d-plain's defaults. Its method is ignored (runs are plain)."""
     model_overrides: Dict[str, str] = field(default_factory=dict)
-    """Extra dotted TrainerConfig overrides of every run, values in YAML
+    """Extra dotted TrainerConfig overrides of every run (after model_preset's), values in YAML
     (e.g. --model-overrides pipeline.model.num_random 5000)."""
     seed: int = 0
     """machine.seed of the runs."""
@@ -190,6 +194,8 @@ def _run_trainer(scene: Path, num_views: int, config: TripletsConfig, num_images
     trainer_config.vis = "tensorboard"
     trainer_config.machine.seed = config.seed
     trainer_config.pipeline.model.rasterizer_backend = config.rasterizer_backend
+    if config.model_preset is not None:
+        apply_overrides(trainer_config, preset_overrides(config.model_preset), source=str(config.model_preset))
     overrides = {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in config.model_overrides.items()}
     apply_overrides(trainer_config, overrides, source="TripletsConfig.model_overrides")
     trainer_config.load_dir = load_dir

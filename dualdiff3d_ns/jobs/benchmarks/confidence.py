@@ -13,7 +13,8 @@ error of the refined view against the ground truth, e = mean over RGB of |I_refi
   change of the views CDW accepts and rejects with the given image-level thresholds.
 
     dualdiff3d-confidence --triplets trip/fern-loo --refiner REFINER \\
-        --made-with.downscale-factor 32 --made-with.rasterizer-backend torch --made-with.model-overrides ... \\
+        --made-with.downscale-factor 32 --made-with.rasterizer-backend torch \\
+        --made-with.model-preset refiner-triplets \\
         --out-json confidence-fern-loo.json
 
 `--made-with` must repeat the settings the triplets were made with (the run is rebuilt to load its checkpoint); a

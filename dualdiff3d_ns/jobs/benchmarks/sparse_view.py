@@ -51,7 +51,7 @@ from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indi
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.config_fields import get_field, has_field
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
-from dualdiff3d_ns.presets import PRESET_DIR, find_preset
+from dualdiff3d_ns.presets import PRESET_DIR, find_preset, preset_overrides
 from dualdiff3d_ns.jobs.run_files import RunFilesError, latest_pseudo_view, pseudo_view_images, test_view_pair
 
 from .report import summary_table
@@ -238,20 +238,9 @@ class Schedule:
 
 
 # ----------------------------------------------------------------------------------------------------------- scales
-CPU_MODEL = {
-    "pipeline.model.rasterizer_backend": "torch",
-    "pipeline.model.num_downscales": 0,
-    "pipeline.model.num_random": 3000,
-    "pipeline.model.warmup_length": 100,
-    "pipeline.model.refine_every": 50,
-    "pipeline.model.sh_degree_interval": 200,
-    "pipeline.model.stop_split_at": 300,
-}
-"""3DGS settings of the CPU scale (the refiner triplets' recipe, docs/refiner.md, with densification stopped earlier):
-the pure-torch rasterizer, full resolution from the start, 3,000 initial Gaussians (random ones measured below),
-densification every 50
-iterations from 100 to 300, which holds fern at about 4.5k Gaussians (measured 2026-12-17 at 1,000 iterations: plain fern 16.67 dB in
-7.7 min beside a second run; densifying to 500 with a doubled gradient threshold grew 15.5k Gaussians at 0.8 s a step)."""
+CPU_MODEL = preset_overrides("cpu-benchmark")
+"""3DGS settings of the CPU scale: the cpu-benchmark preset (dualdiff3d_ns/configs/cpu-benchmark.yaml, the refiner
+triplets' recipe with densification stopped earlier)."""
 
 
 @dataclass(frozen=True)
