@@ -3,9 +3,12 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
+import textwrap
 from pathlib import Path
-from typing import Any
+from typing import Any, Dict
 
 from dualdiff3d_ns.errors import DualDiff3DError
 
@@ -76,3 +79,21 @@ def set_field(config: Any, dotted: str, value: Any) -> None:
         return
     current = _child(node, leaf, dotted)
     setattr(node, leaf, _coerce(current, value, dotted))
+
+
+def field_docstrings(cls: type) -> Dict[str, str]:
+    """The docstring written under each field of a dataclass (``name: T = default`` followed by a string literal), read
+    from the source of the class and its bases, a subclass's winning: the help text tyro shows for the field."""
+    docs: Dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        except (OSError, TypeError):  # a class made at run time has no source
+            continue
+        for node, after in zip(body, body[1:]):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                    and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+                docs[node.target.id] = inspect.cleandoc(after.value.value)
+    return docs

@@ -38,6 +38,8 @@ ALLOWED: Dict[str, Set[str]] = {
 }
 # The one module of rro/ that builds a refiner (everything else in rro/ sees only the Refiner protocol).
 RRO_REFINER_FACTORY = f"{PACKAGE}.rro.refiner_factory"  # rro/refiner_protocol.py holds the protocol
+# rro/config.py derives the loop's refiner options (rro.refiner) from DualDiffConfig: it reads the config, builds nothing.
+RRO_CONFIG, REFINER_CONFIG = f"{PACKAGE}.rro.config", f"{PACKAGE}.refiner.config"
 
 
 def _module_name(path: Path) -> str:
@@ -169,7 +171,8 @@ def test_every_room_imports_only_the_rooms_below_it(graph):
 def test_the_loop_builds_its_refiner_in_one_module_only(graph):
     users = sorted({name for name, imports in graph.items() if _room(name) == "rro"
                     for target, _, _ in imports if _room(target) == "refiner"})
-    assert users == [RRO_REFINER_FACTORY]
+    assert users == sorted([RRO_REFINER_FACTORY, RRO_CONFIG])
+    assert {target for target, _, _ in graph[RRO_CONFIG] if _room(target) == "refiner"} == {REFINER_CONFIG}
 
 
 def test_the_refiner_package_knows_nothing_of_nerfstudio():

@@ -150,6 +150,32 @@ def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path
     assert loaded.config.noise_strength == 0.0 and loaded.config.timestep == 199
 
 
+def test_refiner_options_are_dualdiffconfigs_runtime_fields_with_its_help_and_old_run_configs_load(capsys):
+    import dataclasses
+
+    import tyro
+    import yaml
+
+    from dualdiff3d_ns.config_fields import field_docstrings
+    from dualdiff3d_ns.refiner.config import RUNTIME_FIELDS, DualDiffConfig
+
+    names = [f.name for f in dataclasses.fields(RefinerOptions)]
+    assert names == [*RUNTIME_FIELDS, "base_model", "local_files_only"]
+    assert all(getattr(RefinerOptions(), name) is None for name in names)  # unset: the checkpoint's value
+    with pytest.raises(SystemExit):
+        tyro.cli(RefinerOptions, args=["--help"])
+    shown = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    for name, doc in field_docstrings(DualDiffConfig).items():
+        if name in RUNTIME_FIELDS:  # the flag with DualDiffConfig's help text (its first words)
+            assert f"--{name.replace('_', '-')}" in shown and " ".join(doc.split()[:4]) in shown, name
+    # A run's config.yml written before the options were derived (a tuple for process_size) still loads.
+    saved = ("!!python/object:dualdiff3d_ns.rro.config.RefinerOptions\n"
+             "{noise_strength: 0.3, process_size: !!python/tuple [24, 32], timestep: null, base_model: null}\n")
+    options = yaml.load(saved, Loader=yaml.Loader)
+    assert isinstance(options, RefinerOptions)
+    assert options.load_arguments() == {"noise_strength": 0.3, "process_size": [24, 32]}
+
+
 def test_a_refiner_option_no_refiner_accepts_fails_at_setup_naming_the_field():
     with pytest.raises(RROConfigError, match="rro.refiner.noise_strength"):
         _datamanager(refiner=RefinerOptions(noise_strength=2.0))

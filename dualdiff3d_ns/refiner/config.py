@@ -146,6 +146,13 @@ MODES = REFINER_MODES
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
+RUNTIME_FIELDS: tuple[str, ...] = ("timestep", "noise_strength", "gamma", "ignore_skip", "process_size", "pad_multiple",
+                                   "dtype", "autocast", "merge_lora", "sdpa_backends", "channels_last", "cuda_graph")
+"""DualDiffConfig fields that may differ from what the weights were trained or saved with (load_refiner overrides
+them); the others are the layout (size, UNet / VAE configs, LoRA, prompt, the step's form) and must match the weights.
+The RRO loop's rro.refiner options are these fields (dualdiff3d_ns.rro.config.RefinerOptions)."""
+
+
 class RefinerConfigError(DualDiff3DError, ValueError):
     """A DualDiffConfig field (or a config.json written from one) has a value the refiner cannot use."""
 

@@ -7,9 +7,13 @@ leaves open (α, β, γ, thresholds, η, the real-view ratio, candidate counts) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, make_dataclass
 from pathlib import Path
-from typing import Any, Dict, Literal, Optional, Tuple
+from typing import Annotated, Any, Dict, Literal, Optional, get_type_hints
+
+from typing_extensions import Doc
+
+from dualdiff3d_ns.config_fields import field_docstrings
 
 from dualdiff3d_ns.paper import (
     NUM_REFINE_SAMPLES,
@@ -20,6 +24,7 @@ from dualdiff3d_ns.paper import (
     VALIDATE_EVERY,
     RefinerMode,
 )
+from dualdiff3d_ns.refiner.config import RUNTIME_FIELDS, DualDiffConfig
 from dualdiff3d_ns.rro.cdw import CDWConfig
 from dualdiff3d_ns.rro.errors import RROConfigError
 from dualdiff3d_ns.rro.psf import PSFConfig
@@ -28,54 +33,46 @@ ValidationViews = Literal["auto", "held-out", "train", "leave-one-out"]
 
 
 @dataclass
-class RefinerOptions:
-    """Refiner settings for the RRO loop, passed by name to `dualdiff3d_ns.refiner.load_refiner`; None keeps the
-    checkpoint's value (see DualDiffConfig in dualdiff3d_ns/refiner/config.py for each field's meaning).
+class RefinerLoadArguments:
+    """The load_refiner arguments among the RRO loop's refiner options that are not DualDiffConfig fields."""
 
-    Only settings that may differ from what the weights were trained or saved with are here: layout fields (size,
-    UNet / VAE configs, LoRA rank, prompt) must match the weights. K is rro.num_refine_samples, the mode
-    rro.refiner_mode and the weights rro.refiner_weights.
-    """
-
-    timestep: Optional[int] = None
-    """Fixed denoising timestep t of the single step (Difix and our checkpoints: 199)."""
-    noise_strength: Optional[float] = None
-    """Forward-process noise added at t, in [0, 1] (0 = Difix: the clean latent is x_t); it makes the K samples
-    differ beyond the VAE posterior sample, i.e. it drives C_var."""
-    gamma: Optional[float] = None
-    """Scale of the encoder activations fed to the VAE skip convs (Difix: 1)."""
-    ignore_skip: Optional[bool] = None
-    """Decode without the encoder->decoder skips (Difix ignore_skip)."""
-    process_size: Optional[Tuple[int, int]] = None
-    """(H, W) views are resized to for refining and back afterwards (Difix's script: 576 1024)."""
-    pad_multiple: Optional[int] = None
-    """Inputs are reflect-padded to a multiple of this (at least the VAE's down-sampling factor) and cropped back."""
-    dtype: Optional[Literal["auto", "float32", "bfloat16", "float16"]] = None
-    """Weight dtype: auto = bfloat16 on CUDA, float32 on CPU."""
-    autocast: Optional[bool] = None
-    """Run under bf16 autocast on CUDA (never on CPU)."""
-    merge_lora: Optional[bool] = None
-    """Fold the decoder LoRA into its base weights after loading (faster inference)."""
-    sdpa_backends: Optional[Tuple[str, ...]] = None
-    """SDPA kernels allowed in the UNets, by torch.nn.attention.SDPBackend name (FLASH_ATTENTION, EFFICIENT_ATTENTION,
-    CUDNN_ATTENTION, MATH)."""
-    channels_last: Optional[bool] = None
-    """Keep the UNet / VAE convolutions in channels_last memory format."""
-    cuda_graph: Optional[bool] = None
-    """Replay the structure UNet from captured CUDA graphs, one per input shape (CUDA only)."""
     base_model: Optional[Path] = None
     """Difix training .pkl weights only: the sd-turbo (or Difix) folder holding the VAE base weights and text encoder."""
     local_files_only: Optional[bool] = None
     """Hub-id weights: True uses the local hub cache only, False may download (None: as HF_HUB_OFFLINE says)."""
 
-    def load_arguments(self) -> Dict[str, Any]:
-        """The keyword arguments for load_refiner: every field that is set (sequences as lists)."""
-        arguments = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if value is not None:
-                arguments[f.name] = list(value) if isinstance(value, tuple) else value
-        return arguments
+
+def _load_arguments(self: Any) -> Dict[str, Any]:
+    """The keyword arguments for load_refiner: every field that is set (sequences as lists)."""
+    arguments = {}
+    for f in fields(self):
+        value = getattr(self, f.name)
+        if value is not None:
+            arguments[f.name] = list(value) if isinstance(value, tuple) else value
+    return arguments
+
+
+def _refiner_options() -> type:
+    # One field per DualDiffConfig runtime field, then the load arguments, each Optional (None: the checkpoint's value)
+    # with its docstring carried as a PEP 727 Doc, which tyro shows as the flag's help.
+    sources = [(DualDiffConfig, RUNTIME_FIELDS), (RefinerLoadArguments, [f.name for f in fields(RefinerLoadArguments)])]
+    options = []
+    for cls, names in sources:
+        hints, docs = get_type_hints(cls), field_docstrings(cls)
+        options += [(name, Annotated[Optional[hints[name]], Doc(docs[name])], field(default=None)) for name in names]
+    return make_dataclass("RefinerOptions", options, namespace={
+        "__module__": __name__,  # pickles and saved config.yml files name it dualdiff3d_ns.rro.config.RefinerOptions
+        "__doc__": """Refiner settings for the RRO loop, passed by name to `dualdiff3d_ns.refiner.load_refiner`; None
+    keeps the checkpoint's value. The DualDiffConfig fields that may differ from what the weights were trained or saved
+    with (refiner.config.RUNTIME_FIELDS, with DualDiffConfig's help), then the two RefinerLoadArguments. Layout fields
+    (size, UNet / VAE configs, LoRA rank, prompt) must match the weights and are not here. K is rro.num_refine_samples,
+    the mode rro.refiner_mode and the weights rro.refiner_weights.""",
+        "load_arguments": _load_arguments,
+    })
+
+
+RefinerOptions = _refiner_options()
+"""rro.refiner: DualDiffConfig's runtime fields, each Optional (see the class docstring)."""
 
 
 @dataclass

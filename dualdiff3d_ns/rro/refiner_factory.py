@@ -13,16 +13,14 @@ import torch
 
 from dualdiff3d_ns.torch_utils import preserved_rng
 from dualdiff3d_ns.refiner import DualDiffConfig, RefinerConfigError, load_refiner, looks_like_hub_id
+from dualdiff3d_ns.refiner.config import RUNTIME_FIELDS
 from dualdiff3d_ns.rro.config import RefinerOptions, RROConfig, RROConfigError
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
-
-LOAD_ARGUMENTS = ("base_model", "local_files_only")
-"""RefinerOptions fields that are load_refiner arguments rather than DualDiffConfig fields."""
 
 
 def check_refiner_options(options: RefinerOptions) -> None:
     """Fail at set-up, not at the first round, on a value no refiner accepts (the error names the rro.refiner field)."""
-    fields = {k: v for k, v in options.load_arguments().items() if k not in LOAD_ARGUMENTS}
+    fields = {k: v for k, v in options.load_arguments().items() if k in RUNTIME_FIELDS}
     try:
         DualDiffConfig().replace(**fields)
     except RefinerConfigError as err:
