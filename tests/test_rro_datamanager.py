@@ -152,16 +152,18 @@ def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path
 
 def test_refiner_options_are_dualdiffconfigs_runtime_fields_with_its_help_and_old_run_configs_load(capsys):
     import dataclasses
+    import typing
 
     import tyro
     import yaml
 
     from dualdiff3d_ns.config_fields import field_docstrings
-    from dualdiff3d_ns.refiner.config import RUNTIME_FIELDS, DualDiffConfig
+    from dualdiff3d_ns.refiner.config import DTYPES, RUNTIME_FIELDS, DualDiffConfig, WeightDtype
 
     names = [f.name for f in dataclasses.fields(RefinerOptions)]
     assert names == [*RUNTIME_FIELDS, "base_model", "local_files_only"]
     assert all(getattr(RefinerOptions(), name) is None for name in names)  # unset: the checkpoint's value
+    assert set(typing.get_args(WeightDtype)) == {"auto", *DTYPES}  # the --dtype choices are the loader's
     with pytest.raises(SystemExit):
         tyro.cli(RefinerOptions, args=["--help"])
     shown = " ".join(capsys.readouterr().out.replace("│", " ").split())

@@ -10,7 +10,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -144,6 +144,8 @@ SIZE_PRESETS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
 
 MODES = REFINER_MODES
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+WeightDtype = Literal["auto", "float32", "bfloat16", "float16"]
+"""DualDiffConfig.dtype: "auto" or a DTYPES name (the type lists them for the CLI's choices)."""
 
 
 RUNTIME_FIELDS: tuple[str, ...] = ("timestep", "noise_strength", "gamma", "ignore_skip", "process_size", "pad_multiple",
@@ -203,7 +205,7 @@ class DualDiffConfig:
     process_size: list[int] | None = None
     """(H, W) to resize inputs to before refining and back afterwards (Difix's script: 576x1024);
     None = refine at the input resolution."""
-    dtype: str = "auto"
+    dtype: WeightDtype = "auto"
     """Weight dtype: "auto" = bfloat16 on CUDA, float32 on CPU; or "float32" / "bfloat16" / "float16"."""
     autocast: bool = True
     """Run under bf16 autocast on CUDA (never on CPU, where everything is fp32)."""
