@@ -58,6 +58,8 @@ def read_preset(name_or_path: Union[str, Path], _seen: Tuple[Path, ...] = ()) ->
     if "method" not in spec:
         raise PresetError(f"{path}: missing 'method' (dualdiff3d or dualdiff3d-plain)")
     method = str(spec["method"])
+    if method.endswith((".yaml", ".yml")) and not Path(method).is_absolute():
+        method = str(path.parent / method)  # a base preset's path is relative to the preset's folder
     if find_preset(method) is None:
         return Preset(path, method, None, dict(overrides))
     base = read_preset(method, (*_seen, path))

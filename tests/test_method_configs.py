@@ -81,9 +81,13 @@ def test_a_preset_named_as_method_is_its_base_and_its_own_overrides_win():
     assert preset_overrides("cpu-benchmark", under="pipeline.model") == cpu.overrides
 
 
-def test_presets_that_name_each_other_as_base_are_refused(tmp_path):
-    (tmp_path / "a.yaml").write_text(f"method: {tmp_path / 'b.yaml'}\noverrides: {{}}\n")
-    (tmp_path / "b.yaml").write_text(f"method: {tmp_path / 'a.yaml'}\noverrides: {{}}\n")
+def test_a_base_preset_path_is_read_beside_the_preset_and_a_circle_is_refused(tmp_path):
+    (tmp_path / "mine.yaml").write_text("method: cpu-benchmark\noverrides: {pipeline.model.num_random: 500}\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "child.yaml").write_text("method: ../mine.yaml\noverrides: {}\n")  # beside the preset
+    assert load_preset(tmp_path / "sub" / "child.yaml").pipeline.model.num_random == 500
+    (tmp_path / "a.yaml").write_text("method: b.yaml\noverrides: {}\n")
+    (tmp_path / "b.yaml").write_text("method: a.yaml\noverrides: {}\n")
     with pytest.raises(PresetError, match="its base presets name it again"):
         load_preset(tmp_path / "a.yaml")
 
