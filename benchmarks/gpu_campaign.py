@@ -60,7 +60,8 @@ from dualdiff3d_ns.jobs.make_triplets import TripletsConfig
 from dualdiff3d_ns.refiner.loading import CONFIG_FILE, WEIGHTS_FILE
 from dualdiff3d_ns.refiner.train.evaluate import RefinerEvalConfig
 from dualdiff3d_ns.refiner.train.losses import RefinerLossConfig
-from dualdiff3d_ns.refiner.train.trainer import REFINER_DIR, STATE_FILE, RefinerTrainConfig, RefinerTrainer
+from dualdiff3d_ns.presets import preset_overrides
+from dualdiff3d_ns.refiner.train.trainer import CHECKPOINTS_DIR, REFINER_DIR, STATE_FILE, RefinerTrainConfig, RefinerTrainer
 from dualdiff3d_ns.refiner.train.triplets import merge_triplets
 
 REPO = Path(__file__).resolve().parents[1]
@@ -193,17 +194,9 @@ MAKE_TRIPLETS = "dualdiff3d_ns.jobs.make_triplets"
 TRAIN_REFINER = "dualdiff3d_ns.refiner.train.trainer"
 EVAL_REFINER = "dualdiff3d_ns.refiner.train.evaluate"
 """The package's CLIs (dualdiff3d-make-triplets, -train-refiner, -eval-refiner), run as ``python -m``."""
-TRIPLET_3DGS = {
-    "pipeline.model.num_downscales": 0,
-    "pipeline.model.num_random": 3000,
-    "pipeline.model.warmup_length": 100,
-    "pipeline.model.refine_every": 50,
-    "pipeline.model.sh_degree_interval": 200,
-    "pipeline.model.stop_split_at": 600,
-}
-"""The refiner triplets' 3DGS recipe (docs/refiner.md's CPU recipe, at AdaptRefinerConfig.iterations = 800
-iterations): full resolution from the start, 3,000 random initial Gaussians, densification every 50 iterations from
-100 to 600. Its one copy under benchmarks/ (a preset of the package is to hold it: issue 25 item 3)."""
+TRIPLET_3DGS = preset_overrides("refiner-triplets")
+"""The refiner triplets' 3DGS recipe: the package's refiner-triplets preset (dualdiff3d_ns/configs/), run for
+AdaptRefinerConfig.iterations = 800 iterations."""
 GPU_3DGS = {**TRIPLET_3DGS, "pipeline.model.warmup_length": 300, "pipeline.model.refine_every": 100,
             "pipeline.model.sh_degree_interval": 500, "pipeline.model.stop_split_at": 2500}
 """Step g's GPU size: the same at 3,000 iterations on 252x189 (densification from 300 to 2,500)."""
@@ -300,7 +293,7 @@ def complete_checkpoints(run: Path) -> Dict[int, Path]:
     """step -> refiner folder of every complete checkpoint of a training run (its state file is written last): a
     training stopped at the stage's end leaves fewer."""
     found = {}
-    for folder in sorted((run / "checkpoints").glob("step-*")):
+    for folder in sorted((run / CHECKPOINTS_DIR).glob("step-*")):
         if (folder / STATE_FILE).is_file() and (folder / REFINER_DIR).is_dir():
             found[int(folder.name.split("-")[-1])] = folder / REFINER_DIR
     return found

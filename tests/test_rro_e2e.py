@@ -12,7 +12,8 @@ import pytest
 import torch
 import yaml
 
-from tests.conftest import BIN, run_cli as run
+from dualdiff3d_ns.checkpoints import checkpoint_file_name
+from tests.conftest import BIN, SAMPLE_SCENE_DATA, run_cli as run
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +38,7 @@ FLAGS = [
     "--pipeline.datamanager.rro.cdw.min-mean-confidence", "0.1",
     "--pipeline.datamanager.rro.cdw.min-kept-fraction", "0.1",
 ]
-DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+DATA = SAMPLE_SCENE_DATA
 
 
 def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[str]) -> Path:
@@ -49,7 +50,7 @@ def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[
 
 
 def checkpoint(run_dir: Path, step: int) -> dict:
-    return torch.load(run_dir / "nerfstudio_models" / f"step-{step:09d}.ckpt", map_location="cpu", weights_only=False)
+    return torch.load(run_dir / "nerfstudio_models" / checkpoint_file_name(step), map_location="cpu", weights_only=False)
 
 
 @pytest.fixture(scope="module")

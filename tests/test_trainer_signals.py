@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, digest, run_cli
+from dualdiff3d_ns.checkpoints import checkpoint_file_name
+from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, SAMPLE_SCENE_DATA, digest, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +22,7 @@ FLAGS = ["--vis", "tensorboard", "--logging.steps-per-log", "1", "--steps-per-sa
          "--steps-per-eval-image", "100000", "--steps-per-eval-all-images", "100000",
          "--pipeline.datamanager.cache-images", "gpu", "--pipeline.model.rasterizer-backend", "torch",
          "--pipeline.model.num-downscales", "0", "--pipeline.model.num-random", "500"]
-DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
+DATA = SAMPLE_SCENE_DATA
 
 
 def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(sample_scene, lpips_weights_dir,
@@ -55,7 +56,7 @@ def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(s
     run_cli(cmd[:-len(FLAGS) - len(DATA)][:-2] + ["--max-num-iterations", "3", "--load-dir", str(path.parent),
                                                   *FLAGS, *DATA], timeout=600, cwd=tmp_path)
     final = sorted(path.parent.glob("step-*.ckpt"))[-1]
-    assert final.name == f"step-{saved + 3:09d}.ckpt"
+    assert final.name == checkpoint_file_name(saved + 3)
 
 
 def _start(cmd, log: Path, cwd: Path, **env: str) -> subprocess.Popen:
