@@ -31,6 +31,7 @@ from dualdiff3d_ns.model import DualDiff3DModelConfig
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, TOTAL_ITERATIONS
 from dualdiff3d_ns.presets import PresetError, preset_path
 from dualdiff3d_ns.rro.datamanager import RRODatamanagerConfig
+from dualdiff3d_ns.rro.pipeline import RROPipelineConfig
 from dualdiff3d_ns.torch_utils import default_device
 from dualdiff3d_ns.trainer import DualDiff3DTrainerConfig
 
@@ -62,8 +63,10 @@ def build_trainer_config(method_name: str) -> TrainerConfig:
     datamanager = FullImageDatamanagerConfig(
         dataparser=LLFFDataParserConfig(), cache_images_type="uint8", cache_images="gpu"
     )
-    if method_name == "dualdiff3d":
-        datamanager = _rro_datamanager(datamanager)
+    if method_name == "dualdiff3d":  # the RRO loop: its datamanager (pool, views), its pipeline (callbacks, surgery)
+        pipeline = RROPipelineConfig(datamanager=_rro_datamanager(datamanager), model=DualDiff3DModelConfig())
+    else:
+        pipeline = VanillaPipelineConfig(datamanager=datamanager, model=DualDiff3DModelConfig())
     return DualDiff3DTrainerConfig(
         method_name=method_name,
         steps_per_eval_image=500,
@@ -72,7 +75,7 @@ def build_trainer_config(method_name: str) -> TrainerConfig:
         steps_per_eval_all_images=5000,
         max_num_iterations=TOTAL_ITERATIONS,
         mixed_precision=False,
-        pipeline=VanillaPipelineConfig(datamanager=datamanager, model=DualDiff3DModelConfig()),
+        pipeline=pipeline,
         optimizers=_optimizers(decay_steps=PLAIN_ITERATIONS),
         viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
         vis="viewer",

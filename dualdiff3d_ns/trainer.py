@@ -51,7 +51,8 @@ from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.paths import cannot_write
 from dualdiff3d_ns.rasterize import select_backend
 from dualdiff3d_ns.run_folder import RunFolderGuard
-from dualdiff3d_ns.rro.datamanager import RRODatamanager
+from dualdiff3d_ns.rro.datamanager import RRODatamanager, RRODatamanagerConfig
+from dualdiff3d_ns.rro.pipeline import RROPipeline, RROPipelineConfig
 
 CONFIG_FILE = "config.yml"
 RESUME_KEY = "resume"
@@ -156,6 +157,8 @@ class DualDiff3DTrainer(Trainer):
         self._start_guard: Optional[RunFolderGuard] = None
         self._exiting = False  # set once a stop signal ended the run: stop signals stay ignored until the process exits
         # A stop signal in set-up is ours: nerfstudio's launch() would swallow Ctrl-C's KeyboardInterrupt (exit 0).
+        if isinstance(self.config.pipeline.datamanager, RRODatamanagerConfig):  # a config.yml from before RROPipeline
+            self.config.pipeline = RROPipelineConfig.of(self.config.pipeline)
         handlers = self._install_signal_handlers(self._on_start_signal)
         try:
             with one_line_errors():
@@ -348,8 +351,8 @@ class DualDiff3DTrainer(Trainer):
         # nerfstudio 1.1.5's Trainer.train ends with _after_train, which saves the final checkpoint and then runs the
         # AFTER_TRAIN callbacks: the RRO final guard must run before that save, so it is called here.
         datamanager = self.pipeline.datamanager
-        if isinstance(datamanager, RRODatamanager):
-            datamanager.finish_training(self.step, self.pipeline.model, self.optimizers)
+        if isinstance(self.pipeline, RROPipeline) and isinstance(datamanager, RRODatamanager):
+            self.pipeline.finish_training(self.step)
             self._plain_twin_guard(datamanager)
         super()._after_train()
 

@@ -1,9 +1,12 @@
 """The reliability-enhanced Render-Refine-Optimize loop of DualDiff3D (paper §DualDiff3D).
 
-Small objects with explicit state, called in order by the RRO training callbacks:
-``PSFSampler`` (psf_cameras) -> refiner -> ``ConfidenceWeighting`` (confidence_mask M, PSF filtering) ->
-``PseudoViewPool`` (the augmented training set) -> ``ValidationMonitor`` + ``RollbackCache`` (rollback_state),
-on the ``RROSchedule``; ``RROConfig`` holds every setting.
+Small objects with explicit state (gsplat's strategy shape), called in order by the RRO pipeline's callback
+through ``RROLoop`` (rro/loop.py): on the ``RROSchedule``, ``RollbackGuard`` validates, rolls back to the round's
+``RollbackCache`` (rollback_state) and keeps the final guard's best scene; ``RefinementRound`` renders the
+``PSFSampler``'s psf_cameras, refines them and weighs them with ``ConfidenceWeighting`` (confidence_mask M) into the
+``PseudoViewPool``; ``MixingSchedule`` serves the pool at the real-view ratio; ``Telemetry`` is where all of them
+report. ``SceneSurgery`` (rro/pipeline.py, bound by ``RROPipeline``) is the only thing that changes the model's
+Gaussians and their optimizers. ``RROConfig`` holds every setting.
 """
 
 from dualdiff3d_ns.rro.cdw import CDWConfig, CDWDecision, ConfidenceWeighting

@@ -1,11 +1,12 @@
 """The RRO datamanager (paper §DualDiff3D, Optimize step): nerfstudio's full-image datamanager plus the pseudo-view
-pool, the RRO loop's training callbacks and the pool's place in checkpoints.
+pool, the RRO loop's views and the pool's and the loop's place in checkpoints.
 
 * ``next_train`` returns a real training view or, at the configured real-view ratio, a pseudo-view of the pool as
   (camera, {"image": I_refine, "confidence_mask": M, "loss_weight", "lpips_weight"}); the model's loss sees the
   ``confidence_mask`` key and applies L_refine.
-* ``get_training_callbacks`` adds one BEFORE_TRAIN_ITERATION callback (validation / rollback / refinement round)
-  and one AFTER_TRAIN callback (summary), so no nerfstudio trainer code is forked.
+* it builds the RRO loop (``rro_loop``) with the views it validates and refines on; the RRO pipeline
+  (rro/pipeline.py) drives it from its training callbacks and does the model-and-optimizer surgery, so no
+  nerfstudio trainer code is forked and the datamanager never sees the optimizers.
 * ``get_extra_state`` / ``set_extra_state`` put the pool (images, masks, cameras) and the loop's state into the
   pipeline state dict, hence into every nerfstudio checkpoint; ``--load-dir`` resumes the rounds. The refiner's
   weights are referenced by path, never saved there.
@@ -13,7 +14,6 @@ pool, the RRO loop's training callbacks and the pool's place in checkpoints.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Optional, Tuple, Type, Union
@@ -22,15 +22,15 @@ import torch
 
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
-from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.geometry import make_cameras
 from dualdiff3d_ns.rro.config import RROConfig, RROConfigError
-from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
+from dualdiff3d_ns.rro.loop import RROLoop
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 from dualdiff3d_ns.rro.refiner_factory import check_refiner_options, check_refiner_weights, make_refiner
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
+from dualdiff3d_ns.rro.views import ViewSet
 
 
 @dataclass
@@ -162,46 +162,6 @@ class RRODatamanager(FullImageDatamanager):
             "pseudo_view_idx": index,
         }
         return camera.to(self.device), batch
-
-    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
-        callbacks = list(super().get_training_callbacks(training_callback_attributes))
-        loop = self.rro_loop
-        if loop is None:
-            return callbacks
-        trainer = training_callback_attributes.trainer
-        model = training_callback_attributes.pipeline.model
-        optimizers = training_callback_attributes.optimizers
-        last = None
-        if trainer is not None:
-            last = getattr(trainer, "_start_step", 0) + trainer.config.max_num_iterations
-            loop.log_path = Path(trainer.base_dir) / "rro_log.jsonl"
-            self._summary_path = Path(trainer.base_dir) / "rro_summary.json"
-        loop.set_schedule(last)
-        CONSOLE.log(loop.describe())
-
-        def rro_before_iteration(step: int) -> None:
-            loop.before_iteration(step, model, optimizers)
-
-        def rro_after_train(step: int) -> None:
-            summary = loop.summary()
-            path = getattr(self, "_summary_path", None)
-            if path is not None:
-                path.write_text(json.dumps(summary, indent=2))
-            CONSOLE.print(
-                f"[bold][RRO] done: {summary['rounds']} rounds ({summary['rounds_skipped']} skipped), "
-                f"{summary['accepted_views']} pseudo-views accepted / {summary['rejected_views']} rejected, "
-                f"{summary['rollbacks']} rollbacks, pool {summary['pool_size']}, validation on "
-                f"{summary['validation_views']} views"
-            )
-
-        callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], rro_before_iteration))
-        callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN], rro_after_train))
-        return callbacks
-
-    def finish_training(self, step: int, model, optimizers) -> None:
-        """The loop's final guard (RROConfig.final_guard); the trainer calls it before its final checkpoint."""
-        if self.rro_loop is not None:
-            self.rro_loop.finish(step, model, optimizers)
 
     # ------------------------------------------------------------------ checkpoints
     def get_extra_state(self) -> Dict[str, Any]:

@@ -1,17 +1,33 @@
 """When the RRO loop acts (paper §Implementation Details): plain 3DGS for `refine_start` iterations, then a
 refinement round every `refine_every` iterations, validation every `validate_every` iterations, and a rollback after
-`patience` consecutive validations that do not improve on the best PSNR of the round.
+`patience` consecutive validations that do not improve on the best PSNR of the round; in between, the mixing
+schedule says which iterations train on a pseudo-view and on which one.
 
-Both objects are pure (steps in, decisions out); the RRO callbacks call them in order every iteration.
+All three are steps in, decisions out; their state is a few plain numbers (checkpointed by the loop).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
+from fractions import Fraction
 from typing import Any, Dict, List, Literal, Optional
+
+import torch
 
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
 from dualdiff3d_ns.rro.errors import RROConfigError
+from dualdiff3d_ns.seeding import derive_seed
+
+
+class Stream(IntEnum):
+    """The loop's random streams, each `derive_seed(rro.seed, stream, key)`: a function of the seed and the step or
+    round only, so a resumed run draws exactly what the uninterrupted one would have."""
+
+    MIX_SLOTS = 0  # key: block of d iterations -> which of its positions serve a pseudo-view
+    MIX_ORDER = 1  # key: pass over the pool -> the order in which that pass visits the pool
+    PSF = 2  # key: round -> the round's psf_cameras
+    REFINER = 3  # key: round -> the refiner's noise for that round
 
 
 @dataclass(frozen=True)
@@ -106,3 +122,54 @@ class ValidationMonitor:
         self.watching = bool(state["watching"])
         self.best = None if state["best"] is None else float(state["best"])
         self.bad_checks = int(state["bad_checks"])
+
+
+@dataclass
+class MixingState:
+    """What the mixing schedule carries between iterations (checkpointed as the loop's ``pseudo_active``)."""
+
+    active: bool = False
+    """Pseudo-views are served: on after a round that left views in the pool, off after a rollback."""
+
+
+class MixingSchedule:
+    """Which iteration trains on a pseudo-view, and on which one (rro.real_view_ratio).
+
+    With real_view_ratio = 1 - p/d, every block of d consecutive iterations holds exactly p pseudo-views, at
+    positions drawn per block from the seed, so pseudo-views never lock onto periodic events (logging,
+    densification, opacity resets). A pure function of (seed, step, pool size) while active: a resumed run serves
+    exactly what the original would have. Pseudo-views are visited in a seeded permutation per pass over the pool.
+    """
+
+    def __init__(self, real_view_ratio: float, seed: int):
+        ratio = Fraction(real_view_ratio).limit_denominator(1000)
+        self.share = 1 - ratio
+        """p/d: exact, p pseudo-views in every block of d iterations."""
+        self.seed = seed
+        """rro.seed (the MIX_* streams)."""
+        self.state = MixingState()
+
+    def pseudo_view_index(self, step: int, pool_size: int) -> Optional[int]:
+        """Pool index to train on at `step`, or None for a real view."""
+        if not self.state.active or pool_size == 0:
+            return None
+        p, d = self.share.numerator, self.share.denominator
+        if p == 0:
+            return None
+        block, pos = divmod(step, d)
+        slots = torch.randperm(d, generator=self._generator(Stream.MIX_SLOTS, block))[:p]
+        if pos not in set(slots.tolist()):
+            return None
+        ordinal = block * p + int((slots < pos).sum())  # pseudo-views served before this one
+        epoch, k = divmod(ordinal, pool_size)
+        order = torch.randperm(pool_size, generator=self._generator(Stream.MIX_ORDER, epoch))
+        return int(order[k])
+
+    def _generator(self, stream: Stream, key: int) -> torch.Generator:
+        return torch.Generator().manual_seed(derive_seed(self.seed, stream, key))
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"pseudo_active": self.state.active}
+
+    def load_state_dict(self, state: Dict[str, Any]) -> None:
+        self.state.active = bool(state["pseudo_active"])
