@@ -27,6 +27,7 @@ count. In order: re-point the optimizers (first step of a run or a resume), vali
 from __future__ import annotations
 
 import time
+from operator import attrgetter
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional
 
@@ -45,10 +46,12 @@ from dualdiff3d_ns.rro.views import ViewSet
 __all__ = ["RROLoop", "ViewSet"]  # ViewSet: what the loop is built from
 
 
-def _alias(part: str, name: str, doc: str) -> property:
-    """A read-write attribute of the loop that is `name` of its part `part` (the loop's public state)."""
-    return property(lambda self: getattr(getattr(self, part), name),
-                    lambda self, value: setattr(getattr(self, part), name, value), doc=doc)
+def _alias(path: str, doc: str) -> property:
+    """A read-write attribute of the loop that is the attribute `path` ("part.state.field") of one of its parts."""
+    owner, _, name = path.rpartition(".")
+    get_owner = attrgetter(owner)
+    return property(lambda self: getattr(get_owner(self), name),
+                    lambda self, value: setattr(get_owner(self), name, value), doc=doc)
 
 
 class RROLoop:
@@ -81,34 +84,22 @@ class RROLoop:
         self._bound_step: Optional[int] = None  # first step of this process: the optimizers are re-pointed there
 
     # The parts' state, under the names the trainer, the datamanager and the tests use.
-    pseudo_active = _alias("_mixing_state", "active", "Pseudo-views are being served (MixingState.active).")
-    rounds_done = _alias("_round_state", "rounds_done", "RoundState.rounds_done")
-    history = _alias("_round_state", "history", "RoundState.history: one summary per round.")
-    decisions = _alias("_round_state", "decisions", "RoundState.decisions: one record per candidate view.")
-    checkpoint_request = _alias("_round_state", "checkpoint_request", "RoundState.checkpoint_request")
-    rollbacks = _alias("_guard_state", "rollbacks", "GuardState.rollbacks")
-    validation_curve = _alias("_guard_state", "validation_curve", "GuardState.validation_curve")
-    baseline_psnr = _alias("_guard_state", "baseline_psnr", "GuardState.baseline_psnr")
-    best_psnr = _alias("_guard_state", "best_psnr", "GuardState.best_psnr")
-    final_guard = _alias("_guard_state", "final_guard", "GuardState.final_guard")
-    cache = _alias("guard", "cache", "The current round's rollback_state (RollbackGuard.cache).")
-    best = _alias("guard", "best", "The final guard's best validated scene (RollbackGuard.best).")
-    monitor = _alias("guard", "monitor", "The round's ValidationMonitor (RollbackGuard.monitor).")
-    log_path = _alias("telemetry", "log_path", "rro_log.jsonl (Telemetry.log_path).")
-    sampler = _alias("rounds", "sampler", "The PSF sampler (RefinementRound.sampler).")
-    cdw = _alias("rounds", "cdw", "Confidence-driven weighting (RefinementRound.cdw).")
-
-    @property
-    def _mixing_state(self):
-        return self.mixing.state
-
-    @property
-    def _round_state(self):
-        return self.rounds.state
-
-    @property
-    def _guard_state(self):
-        return self.guard.state
+    pseudo_active = _alias("mixing.state.active", "Pseudo-views are being served (MixingState.active).")
+    rounds_done = _alias("rounds.state.rounds_done", "RoundState.rounds_done")
+    history = _alias("rounds.state.history", "RoundState.history: one summary per round.")
+    decisions = _alias("rounds.state.decisions", "RoundState.decisions: one record per candidate view.")
+    checkpoint_request = _alias("rounds.state.checkpoint_request", "RoundState.checkpoint_request")
+    rollbacks = _alias("guard.state.rollbacks", "GuardState.rollbacks")
+    validation_curve = _alias("guard.state.validation_curve", "GuardState.validation_curve")
+    baseline_psnr = _alias("guard.state.baseline_psnr", "GuardState.baseline_psnr")
+    best_psnr = _alias("guard.state.best_psnr", "GuardState.best_psnr")
+    final_guard = _alias("guard.state.final_guard", "GuardState.final_guard")
+    cache = _alias("guard.cache", "The current round's rollback_state (RollbackGuard.cache).")
+    best = _alias("guard.best", "The final guard's best validated scene (RollbackGuard.best).")
+    monitor = _alias("guard.monitor", "The round's ValidationMonitor (RollbackGuard.monitor).")
+    log_path = _alias("telemetry.log_path", "rro_log.jsonl (Telemetry.log_path).")
+    sampler = _alias("rounds.sampler", "The PSF sampler (RefinementRound.sampler).")
+    cdw = _alias("rounds.cdw", "Confidence-driven weighting (RefinementRound.cdw).")
 
     # ------------------------------------------------------------------ set-up
     def set_schedule(self, last_iteration: Optional[int]) -> RROSchedule:
