@@ -61,6 +61,12 @@ def triplet_dir(tmp_path) -> Path:
     return tmp_path
 
 
+def _training_images(trainer: RefinerTrainer) -> "dict[str, torch.Tensor]":
+    """The first batch of the trainer's training triplets, stacked (each image is one crop in size: all of it)."""
+    items = [trainer.dataset[i] for i in range(trainer.config.batch_size)]
+    return {key: torch.stack([item[key] for item in items]) for key in ("rendered", "target", "reference")}
+
+
 def _config(triplet_dir: Path, out: Path, **changes) -> RefinerTrainConfig:
     settings = dict(triplets=triplet_dir, output_dir=out, size="tiny", lr=1e-3, batch_size=4, crop_size=SIZE,
                     train_vae_base=True, steps_per_image=0, steps_per_log=1, steps_per_save=1000,
@@ -89,8 +95,8 @@ def test_the_training_forward_is_the_refiners_own_one_step_refinement():
 def test_a_few_steps_on_the_tiny_model_lower_the_loss(triplet_dir, tmp_path, lpips_weights_dir):
     trainer = RefinerTrainer(_config(triplet_dir, tmp_path / "run", loss=RefinerLossConfig(), max_steps=6))
 
-    def fixed_loss() -> float:  # the same crops and noise before and after training
-        batch = trainer._batch(0)
+    def fixed_loss() -> float:  # the same images and noise before and after training
+        batch = _training_images(trainer)
         with torch.no_grad():
             refined = refine_for_training(trainer.refiner, batch["rendered"], batch["reference"],
                                           torch.Generator().manual_seed(0))
@@ -162,7 +168,7 @@ def test_autoencoder_stage_trains_the_vae_alone_and_calibrates_unit_variance_lat
     unet = {k: v.clone() for k, v in trainer.refiner.structure_unet.state_dict().items()}
 
     def reconstruction_error() -> float:
-        images = trainer._batch(0)["target"]
+        images = _training_images(trainer)["target"]
         with torch.no_grad():
             recon, _ = autoencode_for_training(trainer.refiner, images, torch.Generator().manual_seed(0))
         return float(F.mse_loss(recon, images))
@@ -176,12 +182,12 @@ def test_autoencoder_stage_trains_the_vae_alone_and_calibrates_unit_variance_lat
     scale = saved.vae.scaling_factor
     assert scale == pytest.approx(trainer.refiner.vae.scaling_factor) and scale != pytest.approx(0.18215)
     with torch.no_grad():
-        x = saved._to_model_input(torch.stack([trainer.dataset[i]["target"] for i in range(len(trainer.dataset))]),
-                                  (SIZE, SIZE))
+        x = _training_images(trainer)["target"] * 2 - 1  # the VAE's input range (32 px: no padding, asserted below)
         z = saved.encode(x, keep_skips=False)[0].sample(generator=torch.Generator().manual_seed(5))
     assert float((z * scale).std()) == pytest.approx(1.0, abs=0.1)
+    assert SIZE % saved.image_multiple == 0
     # The stage trained the decoder on the untrained refiner's own one-step path: refining = autoencoding.
-    images = trainer._batch(0)["target"]
+    images = _training_images(trainer)["target"]
     with torch.no_grad():
         recon, _ = autoencode_for_training(saved, images, torch.Generator().manual_seed(3))
     refined = saved.refine(images, images, num_samples=1, generator=torch.Generator().manual_seed(3))[:, 0]
@@ -197,7 +203,8 @@ def test_a_from_scratch_refiner_starts_by_decoding_its_own_latent(triplet_dir, t
     rendered, refs = torch.rand(2, 3, SIZE, SIZE, generator=g), torch.rand(2, 3, SIZE, SIZE, generator=g)
     out = refiner.refine(rendered, refs, num_samples=1, generator=torch.Generator().manual_seed(1))[:, 0]
     with torch.no_grad():
-        posterior, skips = refiner.encode(refiner._to_model_input(rendered, (SIZE, SIZE)))
+        assert SIZE % refiner.image_multiple == 0  # the model's input is the image in [-1, 1], not padded
+        posterior, skips = refiner.encode(rendered * 2 - 1)
         z = posterior.sample(generator=torch.Generator().manual_seed(1))
         abar = refiner.scheduler.alphas_cumprod[refiner.config.timestep]
         decoded = refiner.vae.decode(z / abar.sqrt(), skips)
