@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import re
@@ -9,7 +10,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import List
+from typing import List, Optional, Sequence
 
 import pytest
 
@@ -18,6 +19,9 @@ PROGRESS_ROW = re.compile(r"^\s*(\d+) \(\d+\.\d+%\)", re.MULTILINE)
 """nerfstudio's progress rows (step, percent done): printed from the first iteration on."""
 BIN = Path(sys.executable).parent  # the console scripts of this environment (ns-train, dualdiff3d-sample, ...)
 SHARED = REPO.parent / "shared"
+HANG_S = 3600
+"""Time limit of one console-script run or wait in the tests: it catches a hang and never measures speed (a 2-core
+machine busy with other work runs these processes several times slower than an idle one)."""
 
 # A private TORCH_HOME so tests prove the offline seeding works from nothing, and never touch the user's cache.
 # Set at import time: subprocesses (ns-train, ns-eval) inherit it.
@@ -49,6 +53,42 @@ def shared_path(*parts: str) -> Path:
     return path
 
 
+OPEN3D_SYSTEM_PACKAGE = "libusb-1.0-0"
+"""The Debian / Ubuntu package of the system library (libusb-1.0.so.0) that open3d's import needs; pip cannot
+install it, .ci/run installs it with apt-get."""
+
+
+@functools.lru_cache(maxsize=None)
+def _open3d_import_error() -> Optional[str]:
+    try:
+        import open3d  # noqa: F401
+    except ImportError as err:
+        return str(err)
+    return None
+
+
+def constant_image_psnr(train: Sequence[Path], test: Sequence[Path]) -> float:
+    """A trained model's baseline: the test images' PSNR (dB, the mean over the images, as ns-eval reports it) of one
+    constant image, the mean colour of the training images, i.e. of a model that learned only the average colour."""
+    import numpy as np
+    from PIL import Image
+
+    def pixels(path: Path):
+        return np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255
+
+    colour = np.mean([pixels(path).reshape(-1, 3).mean(axis=0) for path in train], axis=0)
+    return float(np.mean([-10 * np.log10(np.mean((pixels(path) - colour) ** 2)) for path in test]))
+
+
+def needs_open3d() -> None:
+    """Skip the test, naming the system library and its package, where open3d does not import: nerfstudio reads SfM
+    points and `ns-export` writes its files with open3d, whose import needs libusb-1.0 beside the pip packages."""
+    error = _open3d_import_error()
+    if error is not None:
+        pytest.skip(f"open3d does not import ({error}): it needs the system library libusb-1.0, "
+                    f"`apt-get install {OPEN3D_SYSTEM_PACKAGE}` (.ci/run installs it)")
+
+
 @pytest.fixture(scope="session")
 def lpips_weights_dir() -> Path:
     return shared_path("weights")
@@ -72,7 +112,7 @@ def seeded_generator(seed: int = 0):
     return torch.Generator().manual_seed(seed)
 
 
-def run_cli(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedProcess:
+def run_cli(cmd: List[str], cwd: Path, timeout: float = HANG_S) -> subprocess.CompletedProcess:
     """Run a console script; on failure the assertion shows the tail of its output."""
     proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
     assert proc.returncode == 0, f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
@@ -83,6 +123,6 @@ def run_cli(cmd: List[str], timeout: float, cwd: Path) -> subprocess.CompletedPr
 def sample_scene(tmp_path_factory) -> Path:
     """The embedded sample scene (24 views, 160x120), written once per test session by its console script."""
     scene = tmp_path_factory.mktemp("sample-scene") / "sample"
-    run_cli([str(BIN / "dualdiff3d-sample"), str(scene)], timeout=300, cwd=scene.parent)
+    run_cli([str(BIN / "dualdiff3d-sample"), str(scene)], cwd=scene.parent)
     assert (scene / "poses_bounds.npy").is_file()
     return scene

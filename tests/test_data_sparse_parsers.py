@@ -19,7 +19,7 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 from dualdiff3d_ns.data.blender_sparse_dataparser import BlenderSparseDataParserConfig
 from dualdiff3d_ns.data.nerfstudio_sparse_dataparser import NerfstudioSparseDataParserConfig
 from dualdiff3d_ns.data.sparse_split import DataError, SparseSplitConfig, apply_world_fit
-from tests.conftest import REPO, shared_path
+from tests.conftest import REPO, needs_open3d, shared_path
 
 SPLITS = ("train", "val", "test")
 
@@ -168,7 +168,7 @@ def test_points_move_with_the_cameras(tmp_path):
 
 
 def test_nerfstudio_sparse_passes_sfm_points_through(tmp_path):
-    pytest.importorskip("open3d", reason="nerfstudio reads SfM points with open3d (needs libusb)", exc_type=ImportError)
+    needs_open3d()  # nerfstudio's nerfstudio-format parser reads the points with open3d
     from plyfile import PlyData, PlyElement
 
     scene = make_nerfstudio(tmp_path / "n", ply_file_path="sparse_pc.ply")
