@@ -44,7 +44,7 @@ def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[
     cmd = [str(BIN / "ns-train"), "dualdiff3d", "--data", str(data), "--output-dir", str(workdir / "outputs"),
            "--experiment-name", "rro", "--timestamp", timestamp, "--max-num-iterations", str(iters),
            "--steps-per-save", str(MID), *FLAGS, *extra, *DATA]
-    run(cmd, timeout=1500, cwd=workdir)
+    run(cmd, cwd=workdir)  # conftest.HANG_S: a limit that catches a hang, not a slow machine
     return workdir / "outputs" / "rro" / "dualdiff3d" / timestamp
 
 
