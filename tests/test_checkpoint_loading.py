@@ -10,13 +10,15 @@ import sys
 import numpy as np
 import torch
 
+from tests.conftest import HANG_S
+
 LOAD = "import torch, sys; {imp}d = torch.load(sys.argv[1], map_location='cpu'); print(type(d['lr']).__name__)"
 
 
 def _load_in_fresh_process(path, imp: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"}
     return subprocess.run([sys.executable, "-c", LOAD.format(imp=imp), str(path)], capture_output=True, text=True,
-                          env=env, timeout=120)
+                          env=env, timeout=HANG_S)
 
 
 def test_numpy_learning_rates_load_weights_only_once_the_package_is_imported(tmp_path):

@@ -19,7 +19,7 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 from dualdiff3d_ns.data.blender_sparse_dataparser import BlenderSparseDataParserConfig
 from dualdiff3d_ns.data.nerfstudio_sparse_dataparser import NerfstudioSparseDataParserConfig
 from dualdiff3d_ns.data.sparse_split import DataError, SparseSplitConfig, apply_world_fit
-from tests.conftest import REPO, needs_open3d, shared_path
+from tests.conftest import HANG_S, REPO, needs_open3d, shared_path
 
 SPLITS = ("train", "val", "test")
 
@@ -211,7 +211,7 @@ def test_entry_point_module_loads_while_nerfstudio_builds_its_dataparser_list():
         "from nerfstudio.configs.dataparser_configs import all_dataparsers as d\n"
         "print(*(type(d[k]).__name__ for k in ('llff-data', 'blender-sparse', 'nerfstudio-sparse')))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO, timeout=HANG_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.split()[-3:] == [
         "LLFFDataParserConfig", "BlenderSparseDataParserConfig", "NerfstudioSparseDataParserConfig"

@@ -60,7 +60,7 @@ def test_gsplat_available_is_cheap_and_silent_without_cuda():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     ok, imported_backend, seconds = out.stdout.split()  # one line: gsplat printed nothing
     assert ok == "False" and imported_backend == "False"
-    assert float(seconds) < 1.0
+    assert float(seconds) < 30.0  # gsplat's JIT build takes minutes; the check's imports, a second on an idle core
     assert "gsplat" not in out.stderr and "nvcc" not in out.stderr
     assert gsplat_available() is False
 

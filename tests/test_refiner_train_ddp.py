@@ -30,8 +30,9 @@ from safetensors.torch import load_file
 from dualdiff3d_ns.refiner.train import RefinerLossConfig, RefinerTrainConfig, RefinerTrainer
 from dualdiff3d_ns.refiner.train.trainer import DistInfo
 from dualdiff3d_ns.refiner.train.triplets import write_manifest, write_triplets_file
+from tests.conftest import HANG_S
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(HANG_S)
 
 WORLD = 2
 STEPS = 3
@@ -109,7 +110,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(triplets: Path, root: Path, timeout: float = 100.0) -> None:
+def _launch(triplets: Path, root: Path, timeout: float = HANG_S) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the spawned ranks before torch starts its thread pool
     ctx = mp.start_processes(_rank, args=(_free_port(), str(triplets), str(root)), nprocs=WORLD,
                              join=False, daemon=True, start_method="spawn")
