@@ -2,10 +2,11 @@
 and change nothing (issues 13 and 24).
 
 Each case runs a console script (ns-train, dualdiff3d-train, dualdiff3d-refine, dualdiff3d-sample,
-dualdiff3d-seed-weights) on a damaged copy of the sample scene or a tiny scene of another layout. The cases of
-issue 13 each run as a process of their own (~25 s of imports on a busy core), a few at a time; the later cases run
-one after another in one more process (tests/cli_batch.py: the entry-point function with sys.argv set, as the
-script runs it), so that each costs its own start-up work only. Each test then reads its case's result.
+dualdiff3d-seed-weights) on a damaged copy of the sample scene or a tiny scene of another layout. One case of each of
+our own scripts runs as a process of its own (~25 s of imports on a busy core), so that its line is seen alone on a
+fresh process's stderr, before any library warning has fired; every other case runs one after another in one more
+process (tests/cli_batch.py: the entry-point function with sys.argv set, as the script runs it), so that each costs
+its own start-up work only. Each test then reads its case's result.
 """
 
 from __future__ import annotations
@@ -27,13 +28,15 @@ import pytest
 from PIL import Image
 
 from dualdiff3d_ns.refiner import DEFAULT_WEIGHTS_DIR
-from tests.conftest import BIN, PROGRESS_ROW, SHARED, digest
+from tests.conftest import BIN, HANG_S, PROGRESS_ROW, SHARED, digest
 from tests.test_data_sparse_parsers import make_blender, make_nerfstudio
 
 pytestmark = pytest.mark.slow
 
 PARALLEL = 3  # subprocesses at once: start-up is mostly imports, partly waiting on the disk
-TIMEOUT_S = 300
+OWN_PROCESS = ["missing data folder", "refine --out is --input", "dualdiff3d-sample --num-views 1",
+               "dualdiff3d-seed-weights from an empty folder"]
+"""The cases run as a process of their own: one per script of ours (dualdiff3d-train, -refine, -sample, -seed-weights)."""
 NS_FLAGS = ["--vis", "tensorboard", "--max-num-iterations", "2", "--pipeline.model.rasterizer-backend", "torch"]
 LLFF_TINY = ["llff-data", "--downscale-factor", "1"]  # the sample scene is written at its final size in images/
 
@@ -49,8 +52,6 @@ class Case:
     cwd: Optional[Path] = None
     prog: str = ""
     """The script name the line starts with (`<prog>: error: `); default: the command's first word."""
-    batch: bool = False
-    """Run in the shared process of tests/cli_batch.py (cmd[0] names the console script)."""
     gone: List[Path] = field(default_factory=list)
     """Paths the failed start must not leave behind (the run folder it would have made)."""
 
@@ -246,13 +247,13 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
               extra=(), env=None, watched=None) -> None:
         cmd = ["ns-train", method, "--data", str(scene), "--output-dir", str(out), "--experiment-name", slug(name),
                *NS_FLAGS, "--pipeline.model.init", "random", *extra, *parser]
-        cases[name] = Case(cmd, expect, watched or [scene], env=env or {}, prog="ns-train", batch=True,
+        cases[name] = Case(cmd, expect, watched or [scene], env=env or {}, prog="ns-train",
                            gone=[out / slug(name)])
 
     def preset(name: str, scene: Path, expect: List[str], extra=(), env=None) -> None:
         cmd = ["dualdiff3d-train", "sample-scene", "--data", str(scene), "--output-dir", str(out),
                "--experiment-name", slug(name), *NS_FLAGS, *extra]
-        cases[name] = Case(cmd, expect, [scene], env=env or {}, batch=True, gone=[out / slug(name)])
+        cases[name] = Case(cmd, expect, [scene], env=env or {}, gone=[out / slug(name)])
 
     # --- camera sanity: LLFF (the sample scene's layout)
     scene = _copy(sample, root, "duplicated-pose")
@@ -323,14 +324,14 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
         ["ns-train", "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), "--experiment-name",
          "earlier", "--timestamp", "kept", *NS_FLAGS, "--pipeline.model.init", "random",
          "--pipeline.model.rasterizer-backend", "gsplat", "--machine.device-type", "cpu", *LLFF_TINY],
-        ["gsplat 1.4.0 runs on CUDA tensors only"], [scene, good_run], prog="ns-train", batch=True)
+        ["gsplat 1.4.0 runs on CUDA tensors only"], [scene, good_run], prog="ns-train")
 
     scene = _copy(sample, root, "output-dir")
     (root / "outputs-file").write_text("not a folder\n")
     cases["--output-dir is a file"] = Case(
         ["ns-train", "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(root / "outputs-file"), *NS_FLAGS,
          "--pipeline.model.init", "random", *LLFF_TINY], ["--output-dir", "outputs-file is a file, not a folder"],
-        [scene, root / "outputs-file"], prog="ns-train", batch=True)
+        [scene, root / "outputs-file"], prog="ns-train")
 
     # --- rro.refiner.* values no refiner accepts: one line at set-up, not a traceback at the first round
     scene = _copy(sample, root, "refiner-values")
@@ -360,10 +361,10 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
     seed = ["dualdiff3d-seed-weights", "--backbones", "alexnet"]
     cases["dualdiff3d-seed-weights from a truncated npz"] = Case(
         [*seed, "--weights-dir", str(weights)], ["lpips_alexnet.npz: unreadable npz"], [weights],
-        env={"TORCH_HOME": str(root / "empty-torch-home-seed")}, batch=True)
+        env={"TORCH_HOME": str(root / "empty-torch-home-seed")})
     cases["dualdiff3d-seed-weights over a truncated cached file"] = Case(
         seed, ["unreadable cached LPIPS backbone", "delete it"], [cache],
-        env={"TORCH_HOME": str(root / "truncated-cache")}, batch=True)
+        env={"TORCH_HOME": str(root / "truncated-cache")})
 
     # --- run configs given to dualdiff3d-train --load-config
     configs = root / "run-configs"
@@ -375,7 +376,7 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
                                  ("another YAML", configs / "other.yml", "other.yml: not a nerfstudio run config")]:
         cases[f"--load-config: {name}"] = Case(
             ["dualdiff3d-train", "sample-scene", "--data", str(sample), "--output-dir", str(out), *NS_FLAGS,
-             "--load-config", str(target)], [expect], [configs], batch=True)
+             "--load-config", str(target)], [expect], [configs])
 
     # --- dualdiff3d-refine checks its output before any work
     refine_dir = _copy(sample, root, "refine-out")
@@ -386,10 +387,10 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
             ("--out without an image extension", root / "refined.txt", "must end in an image extension"),
             ("--out inside a file", root / "a-file" / "refined.png", "a-file is a file, not a folder"),
             ("--out is a folder", refine_dir, "is a folder; give an image file name")]:
-        cases[f"refine {name}"] = Case([*refine, str(target)], [expect], [refine_dir, root / "a-file"], batch=True)
+        cases[f"refine {name}"] = Case([*refine, str(target)], [expect], [refine_dir, root / "a-file"])
     cases["refine --input is a folder"] = Case(
         ["dualdiff3d-refine", "--input", str(refine_dir / "images"), "--mode", "difix", "--out",
-         str(root / "from-folder.png")], ["--input", "is a folder; give one image file"], [refine_dir], batch=True,
+         str(root / "from-folder.png")], ["--input", "is a folder; give one image file"], [refine_dir],
         gone=[root / "from-folder.png"])
     return cases
 
@@ -397,13 +398,13 @@ def _build_batch_cases(sample: Path, root: Path) -> Dict[str, Case]:
 def _run_batch(cases: Dict[str, Case], work: Path) -> Dict[str, subprocess.CompletedProcess]:
     """Every batch case in one interpreter (tests/cli_batch.py); results shaped like subprocess.run's."""
     names = list(cases)
-    spec = [{"prog": cases[n].cmd[0], "args": cases[n].cmd[1:], "env": cases[n].env,
+    spec = [{"prog": Path(cases[n].cmd[0]).name, "args": cases[n].cmd[1:], "env": cases[n].env,
              "cwd": str(cases[n].cwd) if cases[n].cwd else None} for n in names]
     (work / "cases.json").write_text(json.dumps(spec))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": ""}
     proc = subprocess.run(
         [sys.executable, "-m", "tests.cli_batch", str(work / "cases.json"), str(work / "results.json")],
-        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=TIMEOUT_S * 4, env=env)
+        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=HANG_S, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((work / "results.json").read_text())
     return {n: subprocess.CompletedProcess(cases[n].cmd, r["returncode"], r["stdout"], r["stderr"])
@@ -412,15 +413,16 @@ def _run_batch(cases: Dict[str, Case], work: Path) -> Dict[str, subprocess.Compl
 
 def _run(case: Case) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": "", **case.env}
-    return subprocess.run(case.cmd, cwd=case.cwd, capture_output=True, text=True, timeout=TIMEOUT_S, env=env)
+    return subprocess.run(case.cmd, cwd=case.cwd, capture_output=True, text=True, timeout=HANG_S, env=env)
 
 
 @pytest.fixture(scope="module")
 def scenes(sample_scene, tmp_path_factory):
     root = tmp_path_factory.mktemp("bad-inputs")
     os.environ.setdefault("XDG_CACHE_HOME", str(root / "cache"))  # llff-data's downscale cache, never the user's
-    single, batch = _build_cases(sample_scene, root), _build_batch_cases(sample_scene, root)
-    cases = {**single, **batch}
+    cases = {**_build_cases(sample_scene, root), **_build_batch_cases(sample_scene, root)}
+    single = {name: case for name, case in cases.items() if name in OWN_PROCESS}
+    batch = {name: case for name, case in cases.items() if name not in OWN_PROCESS}
     before = {name: [digest(p) if p.exists() else None for p in case.watched] for name, case in cases.items()}
     with ThreadPoolExecutor(max_workers=PARALLEL + 1) as pool:
         batched = pool.submit(_run_batch, batch, root)
@@ -490,6 +492,6 @@ def test_the_good_run_folder_is_untouched_by_a_failing_start(scenes):
 def test_debug_shows_the_traceback(sample_scene, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": "1"}
     proc = subprocess.run([str(BIN / "dualdiff3d-sample"), str(tmp_path / "s"), "--num-views", "1"],
-                          capture_output=True, text=True, timeout=TIMEOUT_S, env=env)
+                          capture_output=True, text=True, timeout=HANG_S, env=env)
     assert proc.returncode != 0
     assert "Traceback (most recent call last)" in proc.stderr and "--num-views must be >= 2" in proc.stderr
