@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import BIN, run_cli as run, shared_path
+from tests.conftest import BIN, HANG_S, constant_image_psnr, needs_open3d, run_cli as run, shared_path
 
 pytestmark = pytest.mark.slow
 
@@ -37,13 +37,16 @@ SAMPLE_FLAGS = [
 
 
 SAMPLE_SPLIT = ["--downscale-factor", "1", "--split.num-train-views", "6"]  # images/ is already 160x120
+FERN_MARGIN_DB = 3.0
+"""What 30 iterations on fern's 3 views must gain over the training views' mean colour on its test views (measured:
+16.63 dB against 12.10 dB)."""
 
 
 def ns_train(workdir: Path, data: Path, method: str, iters: int, timestamp: str, extra: List[str], split: List[str]) -> Path:
     cmd = [str(BIN / "ns-train"), method, "--data", str(data), "--output-dir", str(workdir / "outputs"),
            "--experiment-name", "e2e", "--timestamp", timestamp, "--vis", "tensorboard",
            "--max-num-iterations", str(iters), "--steps-per-save", str(iters), *extra, "llff-data", *split]
-    run(cmd, timeout=1200, cwd=workdir)
+    run(cmd, cwd=workdir)
     config = workdir / "outputs" / "e2e" / method / timestamp / "config.yml"
     assert config.is_file(), f"ns-train wrote no {config}"
     return config
@@ -51,7 +54,7 @@ def ns_train(workdir: Path, data: Path, method: str, iters: int, timestamp: str,
 
 def ns_eval(workdir: Path, config: Path, name: str) -> dict:
     out = workdir / f"{name}.json"
-    run([str(BIN / "ns-eval"), "--load-config", str(config), "--output-path", str(out)], timeout=600, cwd=workdir)
+    run([str(BIN / "ns-eval"), "--load-config", str(config), "--output-path", str(out)], cwd=workdir)
     return json.loads(out.read_text())["results"]
 
 
@@ -67,7 +70,7 @@ def trained(workdir, sample_scene, lpips_weights_dir) -> Path:
 
 
 def test_ns_train_lists_both_methods(workdir):
-    proc = run([str(BIN / "ns-train"), "--help"], timeout=300, cwd=workdir)
+    proc = run([str(BIN / "ns-train"), "--help"], cwd=workdir)
     assert "dualdiff3d-plain" in proc.stdout and "dualdiff3d " in proc.stdout.replace("\n", " ")
 
 
@@ -106,7 +109,7 @@ def test_viewer_starts_and_answers_http(workdir, trained):
     proc = subprocess.Popen([str(BIN / "ns-viewer"), "--load-config", str(trained), "--viewer.websocket-port", str(port)],
                             cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
     try:
-        deadline = time.time() + 180
+        deadline = time.time() + HANG_S
         status = None
         while time.time() < deadline and proc.poll() is None:
             try:
@@ -142,8 +145,9 @@ def _read_ply_vertices(path: Path) -> "dict[str, np.ndarray]":
 
 
 def test_export_gaussian_splat_writes_every_visible_gaussian(workdir, trained):
+    needs_open3d()  # ns-export imports open3d at start-up, whatever it exports
     out = workdir / "export"
-    run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(trained), "--output-dir", str(out)], timeout=600, cwd=workdir)
+    run([str(BIN / "ns-export"), "gaussian-splat", "--load-config", str(trained), "--output-dir", str(out)], cwd=workdir)
     ply = _read_ply_vertices(out / "splat.ply")
     ckpt = sorted((trained.parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
     params = torch.load(ckpt, map_location="cpu", weights_only=False)["pipeline"]
@@ -163,5 +167,8 @@ def test_short_run_on_real_fern_three_views(workdir, lpips_weights_dir):
     split = json.loads((config.parent / "sparse_split.json").read_text())
     assert split["test"] == [0, 8, 16] and len(split["train"]) == 3
     results = ns_eval(workdir, config, "fern")
-    assert results["psnr"] > 5.0  # a finite, sane image metric on the 3 real test views
+    train, test = ([fern / name for name in split["image_filenames"][part]] for part in ("train", "test"))
+    baseline = constant_image_psnr(train, test)
+    print(f"fern test PSNR: the training views' mean colour {baseline:.2f} dB -> trained {results['psnr']:.2f} dB")
+    assert results["psnr"] >= baseline + FERN_MARGIN_DB
     shutil.rmtree(config.parent / "nerfstudio_models")
