@@ -1,10 +1,13 @@
-"""kill -9 in the middle of a refinement round, then --load-dir from the last periodic checkpoint: the resumed run
-ends with exactly the scene, pool, loop state and optimizer state of an uninterrupted run of the same seed (issue 13).
-A round skipped for a non-finite refinement is checkpointed and training goes on."""
+"""Resuming is exact: a run stopped by SIGTERM in a refinement round (the checkpoint of the last finished iteration,
+one line naming it, exit status 2), resumed with --load-dir from that checkpoint, killed with kill -9 in a later round
+and resumed from the last periodic checkpoint ends with exactly the scene, pool, loop state and optimizer state of an
+uninterrupted run of the same seed (issue 13). A round skipped for a non-finite refinement is checkpointed and
+training goes on."""
 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import time
@@ -15,7 +18,7 @@ import pytest
 import torch
 
 from dualdiff3d_ns.checkpoints import read_checkpoint
-from tests.conftest import BIN
+from tests.conftest import BIN, HANG_S
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +45,7 @@ def _command(scene: Path, out: Path, iterations: int, *extra: str) -> list:
 
 
 def _run(cmd: list, cwd: Path) -> None:
-    proc = subprocess.run(cmd, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(cmd, cwd=cwd, env=ENV, capture_output=True, text=True, timeout=HANG_S)
     assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
 
 
@@ -69,30 +72,54 @@ def _same(a: Any, b: Any, where: str) -> None:
         assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"  # NaN == NaN (no projected pixels)
 
 
-def test_a_run_killed_in_the_rro_phase_resumes_to_the_uninterrupted_result(sample_scene, lpips_weights_dir, tmp_path):
+def _stopped(cmd: list, cwd: Path, log: Path, ready: str, sig: signal.Signals) -> subprocess.CompletedProcess:
+    """Run `cmd` until `ready` is in its output, then send it `sig`; its stderr apart (the run's last line)."""
+    with open(log, "w") as stdout:
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=stdout, stderr=subprocess.PIPE, text=True,
+                                env={**ENV, "PYTHONUNBUFFERED": "1"})
+        deadline = time.time() + HANG_S
+        while time.time() < deadline and proc.poll() is None and ready not in log.read_text(errors="replace"):
+            time.sleep(0.02)
+        assert proc.poll() is None, f"the run ended before {sig.name}:\n{log.read_text()[-3000:]}"
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=HANG_S)
+    return subprocess.CompletedProcess(cmd, proc.returncode, log.read_text(errors="replace"), stderr)
+
+
+def test_a_run_stopped_then_killed_in_the_rro_phase_resumes_to_the_uninterrupted_result(sample_scene,
+                                                                                         lpips_weights_dir, tmp_path):
     whole = tmp_path / "whole"
     _run(_command(sample_scene, whole, ITERATIONS), tmp_path)
     expected = _final(whole)
 
-    killed = tmp_path / "killed"
-    ckpt_dir = killed / "sample" / "dualdiff3d" / "run" / "nerfstudio_models"
-    log = tmp_path / "killed.log"
-    with open(log, "w") as stdout:
-        proc = subprocess.Popen(_command(sample_scene, killed, ITERATIONS), cwd=tmp_path, stdout=stdout,
-                                stderr=subprocess.STDOUT, env={**ENV, "PYTHONUNBUFFERED": "1"})
-        # Kill it in its third round (step 50), as soon as that round's first pseudo-view decision is logged.
-        deadline = time.time() + 900
-        while time.time() < deadline and proc.poll() is None and "round 2 view 0:" not in log.read_text(errors="replace"):
-            time.sleep(0.02)
-        assert proc.poll() is None, f"the run ended before it could be killed:\n{log.read_text()[-3000:]}"
-        proc.send_signal(signal.SIGKILL)  # no handler, no final checkpoint: only what was on disk survives
-        proc.wait(timeout=60)
-    saved = sorted(p.name for p in ckpt_dir.glob("step-*.ckpt"))
-    assert saved == [f"step-{3 * SAVE_EVERY:09d}.ckpt"] and not list(ckpt_dir.glob(".*partial")), saved
+    stopped = tmp_path / "stopped"
+    ckpt_dir = stopped / "sample" / "dualdiff3d" / "run" / "nerfstudio_models"
+    # SIGTERM in the first round (step 10): the iteration in progress finishes, the last finished one is saved, and
+    # the run ends with exit status 2 and one line naming the checkpoint.
+    proc = _stopped(_command(sample_scene, stopped, ITERATIONS), tmp_path, tmp_path / "stopped.log", "round 0 view 0:",
+                    signal.SIGTERM)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    match = re.match(r"ns-train: error: SIGTERM at step (\d+): saved (\S+step-(\d+)\.ckpt); resume", lines[-1])
+    assert match, lines[-1]
+    step, path, saved = int(match.group(1)), Path(match.group(2)), int(match.group(3))
+    assert saved == step - 1 and 10 <= saved < 3 * SAVE_EVERY and path.is_file(), lines[-1]
+    assert sorted(ckpt_dir.glob("step-*.ckpt"))[-1] == path  # what --load-dir loads next
+    state = read_checkpoint(path)
+    assert state["step"] == saved and "_model.gauss_params.means" in state["pipeline"]
+
+    # Resumed from the SIGTERM checkpoint (nerfstudio trains --max-num-iterations MORE steps after the loaded one),
+    # then killed in its third round (step 50), as soon as that round's first pseudo-view decision is logged: no
+    # handler, no final checkpoint, only what was on disk survives.
+    proc = _stopped(_command(sample_scene, stopped, ITERATIONS - (saved + 1), "--load-dir", str(ckpt_dir)), tmp_path,
+                    tmp_path / "killed.log", "round 2 view 0:", signal.SIGKILL)
+    loaded = f"Done loading Nerfstudio checkpoint from {path}"  # (from scratch, steps 0-45 would match too)
+    assert "".join(loaded.split()) in "".join(proc.stdout.split()), proc.stdout[-3000:]  # rich wraps long lines
     last = 3 * SAVE_EVERY
-    # nerfstudio trains --max-num-iterations MORE steps after the loaded one.
-    _run(_command(sample_scene, killed, ITERATIONS - (last + 1), "--load-dir", str(ckpt_dir)), tmp_path)
-    resumed = _final(killed)
+    assert sorted(p.name for p in ckpt_dir.glob("step-*.ckpt")) == [f"step-{last:09d}.ckpt"]
+    assert not list(ckpt_dir.glob(".*partial"))
+    _run(_command(sample_scene, stopped, ITERATIONS - (last + 1), "--load-dir", str(ckpt_dir)), tmp_path)
+    resumed = _final(stopped)
 
     loop = expected["pipeline"]["datamanager._extra_state"]["loop"]
     assert loop["rounds_done"] == [0, 1, 2] and loop["validation_curve"]  # the window crossed rounds and validations
@@ -115,7 +142,7 @@ def test_a_round_skipped_for_a_non_finite_refinement_is_checkpointed_and_trainin
     out = tmp_path / "out"
     cmd = _command(sample_scene, out, 25, f"{RRO}.refiner-weights", str(weights), "--steps-per-save", "100000",
                    "--save-only-latest-checkpoint", "False")
-    proc = subprocess.run(cmd, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(cmd, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=HANG_S)
     text = proc.stdout + proc.stderr
     assert proc.returncode == 0, text[-3000:]
     ckpt_dir = out / "sample" / "dualdiff3d" / "run" / "nerfstudio_models"

@@ -1,5 +1,6 @@
-"""SIGTERM during ns-train: the iteration in progress finishes, a checkpoint of the last finished iteration is
-written, the run ends with one line naming it, and --load-dir resumes from it."""
+"""Stop signals during ns-train: SIGINT / SIGTERM in set-up exit 2 and leave the run folder as it was; a second
+SIGINT in training stops at once with exit status 2. (SIGTERM in training, its checkpoint and the exact resume from
+it: tests/test_trainer_resume.py.)"""
 
 from __future__ import annotations
 
@@ -11,9 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
-from tests.conftest import BIN, PROGRESS_ROW as PROGRESS, digest, run_cli
+from tests.conftest import BIN, HANG_S, PROGRESS_ROW as PROGRESS, digest
 
 pytestmark = pytest.mark.slow
 
@@ -24,47 +24,13 @@ FLAGS = ["--vis", "tensorboard", "--logging.steps-per-log", "1", "--steps-per-sa
 DATA = ["llff-data", "--split.num-train-views", "6", "--downscale-factor", "1"]
 
 
-def test_sigterm_saves_the_last_finished_iteration_and_the_run_resumes_from_it(sample_scene, lpips_weights_dir,
-                                                                               tmp_path):
-    out = tmp_path / "outputs"
-    cmd = [str(BIN / "ns-train"), "dualdiff3d-plain", "--data", str(sample_scene), "--output-dir", str(out),
-           "--timestamp", "sig", "--max-num-iterations", "5000", *FLAGS, *DATA]
-    log = tmp_path / "train.log"
-    with open(log, "w") as stdout:
-        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=stdout, stderr=subprocess.PIPE, text=True,
-                                env={**os.environ, "DUALDIFF3D_DEBUG": ""})
-        deadline = time.time() + 600
-        while time.time() < deadline and proc.poll() is None:
-            steps = [int(s) for s in PROGRESS.findall(log.read_text(errors="replace"))]
-            if steps and max(steps) >= 10:
-                break
-            time.sleep(1)
-        assert proc.poll() is None, f"training ended early:\n{log.read_text()[-3000:]}"
-        proc.send_signal(signal.SIGTERM)
-        _, stderr = proc.communicate(timeout=300)
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
-    match = re.match(r"ns-train: error: SIGTERM at step (\d+): saved (\S+step-(\d+)\.ckpt); resume", lines[-1])
-    assert match, lines[-1]
-    step, path, saved = int(match.group(1)), Path(match.group(2)), int(match.group(3))
-    assert saved == step - 1 and step >= 10 and path.is_file()
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    assert state["step"] == saved and "_model.gauss_params.means" in state["pipeline"]
-
-    # Resume: nerfstudio trains --max-num-iterations more steps after the loaded one.
-    run_cli(cmd[:-len(FLAGS) - len(DATA)][:-2] + ["--max-num-iterations", "3", "--load-dir", str(path.parent),
-                                                  *FLAGS, *DATA], timeout=600, cwd=tmp_path)
-    final = sorted(path.parent.glob("step-*.ckpt"))[-1]
-    assert final.name == f"step-{saved + 3:09d}.ckpt"
-
-
 def _start(cmd, log: Path, cwd: Path, **env: str) -> subprocess.Popen:
     stdout = open(log, "w")
     return subprocess.Popen(cmd, cwd=cwd, stdout=stdout, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "DUALDIFF3D_DEBUG": "", **env})
 
 
-def _wait_for(proc: subprocess.Popen, log: Path, ready, timeout: float = 600) -> None:
+def _wait_for(proc: subprocess.Popen, log: Path, ready, timeout: float = HANG_S) -> None:
     deadline = time.time() + timeout
     while time.time() < deadline and proc.poll() is None:
         if ready(log.read_text(errors="replace")):
@@ -91,7 +57,7 @@ def test_a_stop_signal_during_set_up_exits_2_and_leaves_the_run_folder_as_it_was
     # init=triangulated: the model's set-up matches features for seconds after this line
     _wait_for(proc, log, lambda text: "SIFT features per view" in text)
     proc.send_signal(sig)
-    _, stderr = proc.communicate(timeout=300)
+    _, stderr = proc.communicate(timeout=HANG_S)
     lines = [line for line in stderr.splitlines() if line.strip()]
     assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
     assert lines[-1].startswith(f"ns-train: error: {sig.name} during set-up: stopped before the first iteration; "
@@ -113,14 +79,14 @@ def test_a_second_sigint_during_training_stops_at_once_with_exit_status_2(sample
     proc.send_signal(signal.SIGINT)
     # An impatient user: Ctrl-C again and again until the process has gone. Whichever moment a further signal hits
     # (the iteration, the checkpoint, the error line, the interpreter's exit hooks), no traceback may follow.
-    deadline = time.time() + 300
+    deadline = time.time() + HANG_S
     while proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
         try:
             proc.send_signal(signal.SIGINT)
         except ProcessLookupError:
             break
-    _, stderr = proc.communicate(timeout=300)
+    _, stderr = proc.communicate(timeout=HANG_S)
     lines = [line for line in stderr.splitlines() if line.strip()]
     # nerfstudio's launch() swallows KeyboardInterrupt and exits 0; here either signal ends the run with status 2.
     assert proc.returncode == 2 and "Traceback" not in stderr, stderr[-3000:]
