@@ -28,6 +28,17 @@ def _made_with(out_dir: Path, **changes) -> TripletsConfig:
     return TripletsConfig(**settings)
 
 
+@pytest.fixture(scope="module")
+def triplets(tmp_path_factory, one_cpu_thread):
+    """Leave-one-out triplets of one procedural scene and a tiny refiner, made once for the module's tests."""
+    root = tmp_path_factory.mktemp("confidence")
+    made_with = _made_with(root / "trip", leave_one_out=True)
+    manifest = make_triplets(made_with)
+    refiner = root / "refiner"
+    save_refiner(tiny_refiner(seed=0), refiner)
+    return made_with, manifest, refiner
+
+
 def _snapshot(folder: Path):
     return {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
 
@@ -56,17 +67,14 @@ def test_rank_correlation_orders_confidence_against_error():
     assert _rank_correlation(confidence, error) == pytest.approx(pearson, abs=1e-9)
 
 
-def test_confidence_job_measures_every_view_deterministically_and_writes_nothing_in_the_triplets(tmp_path):
-    made_with = _made_with(tmp_path / "trip", leave_one_out=True)
-    manifest = make_triplets(made_with)
-    refiner = tmp_path / "refiner"
-    save_refiner(tiny_refiner(seed=0), refiner)
-    before = _snapshot(tmp_path / "trip")
+def test_confidence_job_measures_every_view_deterministically_and_writes_nothing_in_the_triplets(triplets, tmp_path):
+    made_with, manifest, refiner = triplets
+    before = _snapshot(made_with.out_dir)
     config = ConfidenceErrorConfig(triplets=manifest.parent, made_with=made_with, refiner=refiner,
                                    noise_strengths=[0.0, 0.5], num_samples=2, thresholds=[0.0, 0.5, 1.01],
                                    out_json=tmp_path / "out.json")
     out = measure_confidence(config)
-    assert _snapshot(tmp_path / "trip") == before
+    assert _snapshot(made_with.out_dir) == before
     assert out["num_views"] == 3  # one left-out training view per leave-one-out run
     for result in out["results"]:
         assert set(result["rank_correlation"]) == {"c_var", "c_diff", "c_proj", "M"}
@@ -81,12 +89,9 @@ def test_confidence_job_measures_every_view_deterministically_and_writes_nothing
     assert json.dumps(again["results"]) == json.dumps(out["results"])  # (NaN != NaN as floats)
 
 
-def test_settings_that_do_not_reproduce_the_stored_renders_are_one_error(tmp_path):
-    made_with = _made_with(tmp_path / "trip")
-    manifest = make_triplets(made_with)
-    refiner = tmp_path / "refiner"
-    save_refiner(tiny_refiner(seed=0), refiner)
-    wrong = _made_with(tmp_path / "trip", downscale_factor=2)
+def test_settings_that_do_not_reproduce_the_stored_renders_are_one_error(triplets):
+    made_with, manifest, refiner = triplets
+    wrong = _made_with(made_with.out_dir, leave_one_out=True, downscale_factor=2)
     with pytest.raises(TripletsError, match="does not reproduce the stored render"):
         measure_confidence(ConfidenceErrorConfig(triplets=manifest.parent, made_with=wrong, refiner=refiner,
                                                  noise_strengths=[0.0], num_samples=1))
