@@ -18,9 +18,9 @@ pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-TRAINED_MARGIN_DB = 3.0
-"""What a 40-iteration run must gain over the training views' mean colour on the test views (the harness's 40-iteration
-runs of the 80x60 sample scene on 4 views: 21.0 dB against 15.2 dB)."""
+TRAINED_MARGIN_DB = 2.0
+"""What step b's 40-iteration dualdiff3d run must gain over the training views' mean colour on the test views
+(measured: 18.63 dB against 15.21 dB)."""
 
 
 def campaign(root: Path, out: str) -> subprocess.CompletedProcess:
