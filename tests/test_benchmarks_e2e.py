@@ -17,6 +17,7 @@ import pytest
 from PIL import Image
 
 from dualdiff3d_ns.jobs.benchmarks import schema
+from tests.conftest import HANG_S
 
 pytestmark = pytest.mark.slow
 
@@ -30,7 +31,7 @@ TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=t
         "--set", "pipeline.model.sh_degree_interval=10"]
 
 
-def run(cmd, timeout=900):
+def run(cmd, timeout=HANG_S):
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
     assert proc.returncode == 0, f"{' '.join(map(str, cmd))} failed ({proc.returncode}):\n{proc.stdout[-5000:]}\n{proc.stderr[-3000:]}"
     return proc
@@ -40,7 +41,7 @@ def run(cmd, timeout=900):
 def bench(tmp_path_factory, lpips_weights_dir):
     root = tmp_path_factory.mktemp("bench")
     run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
-         "--num-views", "16"], timeout=300)
+         "--num-views", "16"], timeout=HANG_S)
     cmd = [sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
            "--views", "4", "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
            "--validate-every", "10", *TINY, "--runs-dir", str(root / "runs"), "--out", str(root / "out" / "results.jsonl"),
@@ -79,7 +80,7 @@ def test_per_run_images_are_small_pngs(bench):
 
 
 def test_finished_runs_are_skipped_when_run_again(bench):
-    again = run(bench["cmd"], timeout=300)
+    again = run(bench["cmd"], timeout=HANG_S)
     assert "2 already in" in again.stdout and "0 to do" in again.stdout
     assert len(schema.read_records(bench["results"])) == 2
 
@@ -90,7 +91,7 @@ def test_report_renders_table_and_grid_from_the_bundle(bench):
         names = tar.getnames()
     assert "results.jsonl" in names and sum(n.endswith(".png") for n in names) == 5
     out = bench["root"] / "docs" / "results.md"
-    run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.report", str(bundle), "--out", str(out)], timeout=300)
+    run([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.report", str(bundle), "--out", str(out)], timeout=HANG_S)
     text = out.read_text()
     assert "## CPU" in text and "## GPU" not in text  # a CPU run sits under its own heading
     table = text.split("### Main table")[1].split("###")[0]

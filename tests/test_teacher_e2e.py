@@ -11,7 +11,7 @@ import pytest
 
 from dualdiff3d_ns.jobs.benchmarks import schema
 from dualdiff3d_ns.jobs.benchmarks.report import load_inputs, write_report
-from tests.conftest import BIN, REPO, run_cli
+from tests.conftest import BIN, HANG_S, REPO, run_cli
 
 pytestmark = pytest.mark.slow
 ITERS = 160  # 80 plain, then 4 rounds every 20 (validation every 5); the teacher trains 3 x 160
@@ -30,12 +30,12 @@ ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
 def table(tmp_path_factory, lpips_weights_dir):
     root = tmp_path_factory.mktemp("teacher")
     run_cli([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
-             "--num-views", "16"], timeout=300, cwd=REPO)
+             "--num-views", "16"], timeout=HANG_S, cwd=REPO)
     out = root / "out" / "results.jsonl"
     # Sized for a slow, busy 2-core machine: about 5 minutes there when it is shared with two other trainings.
     run_cli([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
              "--views", "3", "--methods", *ROWS, "--iters", str(ITERS), "--refine-every", "20", "--validate-every",
-             "5", *TINY, "--runs-dir", str(root / "runs"), "--out", str(out), "--jobs", "2"], timeout=2400, cwd=REPO)
+             "5", *TINY, "--runs-dir", str(root / "runs"), "--out", str(out), "--jobs", "2"], timeout=HANG_S, cwd=REPO)
     records = {r["method"]: r for r in schema.read_records(out)}
     return {"root": root, "out": out, "records": records}
 
