@@ -20,8 +20,8 @@ stay in the tars); commit it at once.
        plain 3DGS on 3 / 6 / 9 views, seeds 0 and 1; the image-residual TAEF2 refiner trained on two scenes and
        scored on the third (DualDiff and Difix-mode), and on all three (the candidate default); stages triplets,
        train, eval (refiner_loso_step)
-    g  the scene-adaptation timing (issue 26 item 4): dualdiff3d-adapt-refiner's recipe on fern and flower at the
-       CPU recipe's size (126x94, 800-iteration leave-one-out 3DGS, 200 steps) and at a GPU size (252x189, 3000
+    g  the scene-adaptation timing (issue 26 item 4): the image-residual variant of dualdiff3d-adapt-refiner's recipe
+       (adaptation_recipe) on fern and flower at the CPU study's size (126x94, 800-iteration leave-one-out 3DGS, 200 steps) and at a GPU size (252x189, 3000
        iterations, 500 steps, 128 px crops), scored on the 3-view runs' held-out renders (adaptation_step)
     p  rasterizer parity and speed, torch backend vs gsplat, with absgrad (benchmarks/raster_parity.py; measured in
        the first GPU call, so last)
@@ -228,7 +228,8 @@ class AdaptSize:
 
 
 def adapt_sizes(tiny: bool) -> List[AdaptSize]:
-    """The CPU recipe's size (126x94, docs/refiner.md: 200 steps) and a GPU-sized one (252x189); --tiny: one tiny."""
+    """The CPU size of the image-residual study (126x94, 200 steps: docs/experiments/2026-12-17-image-residual-
+    adaptation.md) and a GPU-sized one (252x189); --tiny: one tiny."""
     if tiny:
         return [AdaptSize("", None, TINY_ITERATIONS, TINY_3DGS, 4, 32, 2)]
     return [AdaptSize("", 32, AdaptRefinerConfig().iterations, TRIPLET_3DGS, 200, 64, 50),
@@ -492,9 +493,11 @@ def adaptation_step(args: argparse.Namespace, results: Path, scratch: Path) -> S
 
 
 def adaptation_recipe(size: AdaptSize) -> RefinerTrainConfig:
-    """dualdiff3d-adapt-refiner's fine-tuning recipe (AdaptRefinerConfig.train) on the image-residual TAEF2 base in
-    full precision, for `size`'s steps and crop: at the CPU size docs/refiner.md's measured 200 steps (the job's
-    default is 100)."""
+    """The image-residual VARIANT of dualdiff3d-adapt-refiner's recipe, the one step g times: the job's fine-tuning
+    settings (AdaptRefinerConfig.train, the adapt-refiner preset) on the untrained image-residual TAEF2 base in full
+    precision, for `size`'s steps and crop (the CPU size: the 200 steps of
+    docs/experiments/2026-12-17-image-residual-adaptation.md). The job's own default (100 steps, the shipped base,
+    residual left to the weights) is what users run; this variant measures the GPU cost of the residual study."""
     return dataclasses.replace(AdaptRefinerConfig().train, image_residual=True, mixed_precision=False,
                                max_steps=size.steps, crop_size=size.crop, steps_per_save=size.save_every)
 

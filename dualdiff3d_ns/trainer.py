@@ -202,7 +202,9 @@ class DualDiff3DTrainer(Trainer):
     def _ignore_stop_signals(self) -> None:
         """The run is stopping on a signal: a further one (an impatient user's next Ctrl-C) must not break into the
         undo, the checkpoint, the error line or the interpreter's exit hooks (torch's, nerfstudio's) with a
-        traceback. SIGINT and SIGTERM stay ignored until the process has exited; SIGKILL still ends it."""
+        traceback. SIGINT and SIGTERM stay ignored until the process has exited; SIGKILL still ends it. (A program that
+        trains in-process, e.g. dualdiff3d-make-triplets, and goes on after catching TrainingInterrupted puts its own
+        handlers back.)"""
         self._install_signal_handlers(signal.SIG_IGN)
         self._exiting = True
 

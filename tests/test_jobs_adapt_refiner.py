@@ -6,12 +6,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices
 from dualdiff3d_ns.data.sample_scene import SampleSceneConfig, write_sample_scene
+import dualdiff3d_ns.jobs.adapt_refiner as adapt_job
 from dualdiff3d_ns.jobs.adapt_refiner import AdaptRefinerConfig, adapt_refiner
+from dualdiff3d_ns.presets import PresetError
 from dualdiff3d_ns.refiner.loading import save_refiner
 from dualdiff3d_ns.refiner.testing import tiny_refiner
 from dualdiff3d_ns.refiner.train.losses import RefinerLossConfig
@@ -48,3 +51,11 @@ def test_adaptation_fine_tunes_on_leave_one_out_renders_of_training_views_only(t
     before, after = load_file(base / "model.safetensors"), load_file(final / "model.safetensors")
     assert before.keys() == after.keys()
     assert any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_a_recipe_value_the_job_does_not_read_is_refused(monkeypatch):
+    real = adapt_job.preset_overrides(adapt_job.RECIPE)
+    assert set(real) >= set(adapt_job.RECIPE_FIELDS)  # the shipped preset gives every default the job reads
+    monkeypatch.setattr(adapt_job, "preset_overrides", lambda name, under=None: {**real, "downscale_factor": 32})
+    with pytest.raises(PresetError, match="downscale_factor not read by dualdiff3d-adapt-refiner"):
+        AdaptRefinerConfig()

@@ -1,7 +1,8 @@
 # The recipe of dualdiff3d-adapt-refiner (a job preset: dotted overrides of AdaptRefinerConfig, its CLI defaults), as
-# measured in docs/refiner.md ("Scene-adaptive fine-tuning"): leave-one-out 3DGS of the refiner-triplets recipe,
+# measured in docs/experiments/2026-12-17-scene-adaptation.md: leave-one-out 3DGS of the refiner-triplets recipe,
 # 800 iterations; then 100 fine-tuning steps at lr 1e-4 (the zero-initialised skip convs 10x faster), batch 8, 64 px
-# crops of the ~126x94 renders, Gram weight 0.02 (scaled to the crop, see RefinerLossConfig).
+# crops, Gram weight 0.02 (scaled to the crop, see RefinerLossConfig). The study ran on LLFF at 126x94
+# (--downscale-factor 32); the job's default reads the scene's images_8/.
 # 100 steps, not 200: with the image-residual base, fern gained up to 200 steps (+0.26 / +0.44 dB over the renders at
 # 100 / 200) while flower (-0.10 / -0.53 dB) and lego lost more the longer it ran, and adaptation may not read the
 # held-out views that would choose the count per scene. image_residual is left to the base weights (a refiner

@@ -28,7 +28,7 @@ import tyro
 from dualdiff3d_ns.config_fields import set_field
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.make_triplets import TripletsConfig, make_triplets
-from dualdiff3d_ns.presets import preset_overrides
+from dualdiff3d_ns.presets import PresetError, preset_overrides
 from dualdiff3d_ns.refiner.loading import DEFAULT_WEIGHTS_DIR
 from dualdiff3d_ns.refiner.train.trainer import RefinerTrainConfig, RefinerTrainer, TrainConfigError
 
@@ -36,8 +36,17 @@ RECIPE = "adapt-refiner"
 """The job preset that holds this job's defaults (dualdiff3d_ns/configs/adapt-refiner.yaml)."""
 
 
+RECIPE_FIELDS = ("iterations", "model_preset")
+"""The fields of AdaptRefinerConfig whose defaults the preset gives, besides `train.*`."""
+
+
 def _recipe(name: str) -> Any:
-    return preset_overrides(RECIPE)[name]
+    recipe = preset_overrides(RECIPE)
+    unread = sorted(k for k in recipe if k not in RECIPE_FIELDS and not k.startswith("train."))
+    if unread:  # a value in the preset that nothing reads would be a silent no-op
+        raise PresetError(f"{RECIPE} preset: {', '.join(unread)} not read by dualdiff3d-adapt-refiner (it reads "
+                          f"{', '.join(RECIPE_FIELDS)} and train.*)")
+    return recipe[name]
 
 
 def _recipe_train() -> RefinerTrainConfig:

@@ -74,7 +74,8 @@ class TripletsConfig:
     """`pipeline.model.rasterizer_backend`: auto (gsplat on CUDA), gsplat or torch."""
     model_preset: Optional[str] = None
     """Preset (a shipped name or a .yaml) whose overrides every run gets first, e.g. refiner-triplets (the refiner
-    data's CPU recipe, docs/refiner.md); None: dualdiff3d-plain's defaults. Its method is ignored (runs are plain)."""
+    data's CPU recipe, docs/experiments/2026-12-15-taef2-loso.md); None: dualdiff3d-plain's defaults. Its method is
+    ignored (runs are plain); this job's own fields (rasterizer_backend, iterations) and model_overrides win over it."""
     model_overrides: Dict[str, str] = field(default_factory=dict)
     """Extra dotted TrainerConfig overrides of every run (after model_preset's), values in YAML
     (e.g. --model-overrides pipeline.model.num_random 5000)."""
@@ -181,6 +182,8 @@ def _run_trainer(scene: Path, num_views: int, config: TripletsConfig, num_images
                  val_views: Optional[List[int]] = None, load_dir: Optional[Path] = None):
     """The set-up nerfstudio trainer of one plain 3DGS run (from `load_dir`'s newest checkpoint if given)."""
     trainer_config = build_trainer_config("dualdiff3d-plain")
+    if config.model_preset is not None:  # first: this job's own fields below (iterations, backend, ...) win over it
+        apply_overrides(trainer_config, preset_overrides(config.model_preset), source=str(config.model_preset))
     trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images, train_views,
                                                                  val_views)
     trainer_config.pipeline.datamanager.data = scene
@@ -194,8 +197,6 @@ def _run_trainer(scene: Path, num_views: int, config: TripletsConfig, num_images
     trainer_config.vis = "tensorboard"
     trainer_config.machine.seed = config.seed
     trainer_config.pipeline.model.rasterizer_backend = config.rasterizer_backend
-    if config.model_preset is not None:
-        apply_overrides(trainer_config, preset_overrides(config.model_preset), source=str(config.model_preset))
     overrides = {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in config.model_overrides.items()}
     apply_overrides(trainer_config, overrides, source="TripletsConfig.model_overrides")
     trainer_config.load_dir = load_dir

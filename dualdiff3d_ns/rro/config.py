@@ -58,8 +58,8 @@ def _refiner_options() -> type:
     sources = [(DualDiffConfig, RUNTIME_FIELDS), (RefinerLoadArguments, [f.name for f in fields(RefinerLoadArguments)])]
     options = []
     for cls, names in sources:
-        hints, docs = get_type_hints(cls), field_docstrings(cls)
-        options += [(name, Annotated[Optional[hints[name]], Doc(docs[name])], field(default=None)) for name in names]
+        hints, docs = get_type_hints(cls), field_docstrings(cls)  # {} where the source is not shipped: no help text
+        options += [(name, Annotated[Optional[hints[name]], Doc(docs.get(name, ""))], field(default=None)) for name in names]
     return make_dataclass("RefinerOptions", options, namespace={
         "__module__": __name__,  # pickles and saved config.yml files name it dualdiff3d_ns.rro.config.RefinerOptions
         "__doc__": """Refiner settings for the RRO loop, passed by name to `dualdiff3d_ns.refiner.load_refiner`; None
