@@ -1,4 +1,5 @@
-"""One seed helper for every derived random stream (refiner training, the RRO loop's mixing and rounds).
+"""Every rule that derives a seed, in one module: :func:`derive_seed` for new streams (refiner training), and
+:func:`loop_stream_seed`, the RRO loop's historical formulas (mixing and rounds).
 
 Python's ``hash()`` of strings differs between processes, and ``seed + k`` collides between streams; a derived seed
 must depend only on its arguments, the same in every process, rank and run.
@@ -20,3 +21,18 @@ def derive_seed(seed: int, *keys: int) -> int:
     for key in keys:
         value = (value * _PRIME + int(key)) % _MODULUS
     return value
+
+
+def loop_stream_seed(seed: int, stream: int, key: int) -> int:
+    """The seed of one of the RRO loop's four random streams (``rro.schedule.Stream``: 0 mixing slots, 1 mixing
+    order, 2 PSF cameras, 3 refiner noise) under ``rro.seed``, keyed by block, pass or round.
+
+    These are the loop's formulas from before :func:`derive_seed` existed, kept as they were so that every committed
+    RRO run (docs/experiments/, benchmarks/cpu_results/) can be re-run bit for bit at a later commit.
+    """
+    if stream in (0, 1):  # mixing: slot blocks (key ≥ 0) and pool passes (their keys were -1 - pass)
+        mix_key = key if stream == 0 else -1 - key
+        return (int(seed) * _PRIME + 15_485_863 * mix_key) % _MODULUS
+    if stream in (2, 3):  # a round's PSF cameras, and its refiner noise (the same seed + 1)
+        return int(seed) * _PRIME + 7919 * (int(key) + 1) + (stream - 2)
+    raise ValueError(f"unknown loop stream {stream}")

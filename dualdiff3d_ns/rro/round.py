@@ -26,7 +26,7 @@ from dualdiff3d_ns.rro.refiner_protocol import Refiner, wants_cameras
 from dualdiff3d_ns.rro.schedule import Stream
 from dualdiff3d_ns.rro.telemetry import Telemetry
 from dualdiff3d_ns.rro.views import ViewSet, eval_mode, to_float_rgb
-from dualdiff3d_ns.seeding import derive_seed
+from dualdiff3d_ns.seeding import loop_stream_seed
 
 
 class NonFiniteRefinement(DualDiff3DError, RuntimeError):
@@ -169,11 +169,11 @@ class RefinementRound:
         """Render -> refine -> CDW for this round's PSF cameras; accepted views go to the pool (all or nothing)."""
         cfg = self.config
         device = model.device
-        psf_gen = torch.Generator().manual_seed(derive_seed(cfg.seed, Stream.PSF, round_idx))
+        psf_gen = torch.Generator().manual_seed(loop_stream_seed(cfg.seed, Stream.PSF, round_idx))
         cands = self.sampler.sample(self._train_c2w, round_idx, psf_gen)
         if len(cands) == 0:
             return 0, []
-        ref_gen = torch.Generator(device=device).manual_seed(derive_seed(cfg.seed, Stream.REFINER, round_idx))
+        ref_gen = torch.Generator(device=device).manual_seed(loop_stream_seed(cfg.seed, Stream.REFINER, round_idx))
         new_views: List[Dict[str, Any]] = []
         decisions: List[Dict[str, Any]] = []
         with eval_mode(model):

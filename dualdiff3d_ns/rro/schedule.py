@@ -17,12 +17,12 @@ import torch
 
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
 from dualdiff3d_ns.rro.errors import RROConfigError
-from dualdiff3d_ns.seeding import derive_seed
+from dualdiff3d_ns.seeding import loop_stream_seed
 
 
 class Stream(IntEnum):
-    """The loop's random streams, each `derive_seed(rro.seed, stream, key)`: a function of the seed and the step or
-    round only, so a resumed run draws exactly what the uninterrupted one would have."""
+    """The loop's random streams, each `seeding.loop_stream_seed(rro.seed, stream, key)`: a function of the seed and
+    the step or round only, so a resumed run draws exactly what the uninterrupted one would have."""
 
     MIX_SLOTS = 0  # key: block of d iterations -> which of its positions serve a pseudo-view
     MIX_ORDER = 1  # key: pass over the pool -> the order in which that pass visits the pool
@@ -166,7 +166,7 @@ class MixingSchedule:
         return int(order[k])
 
     def _generator(self, stream: Stream, key: int) -> torch.Generator:
-        return torch.Generator().manual_seed(derive_seed(self.seed, stream, key))
+        return torch.Generator().manual_seed(loop_stream_seed(self.seed, stream, key))
 
     def state_dict(self) -> Dict[str, Any]:
         return {"pseudo_active": self.state.active}
