@@ -149,22 +149,18 @@ def test_released_taef2_files_reconstruct_llff_fern():
 
 
 def test_training_augmentation_changes_render_target_and_reference_alike():
-    """Flips and colour jitter (RefinerTrainConfig.flip / color_jitter) draw once per sample: the same flip, channel
+    """Flips and colour jitter (RefinerTrainConfig.flip / color_jitter, applied by trainer.augment) draw once per sample: the same flip, channel
     permutation and gains hit the render, its ground truth and its reference, so no pixel correspondence is lost."""
-    from types import SimpleNamespace
+    from dualdiff3d_ns.refiner.train.trainer import augment
 
-    from dualdiff3d_ns.refiner.train.trainer import RefinerTrainConfig, RefinerTrainer
-
-    config = RefinerTrainConfig(flip=True, color_jitter=0.2)
     image = torch.rand(3, 8, 10, generator=_gen(1))
     images = {"rendered": image, "target": image.clone(), "reference": image.clone()}
     seen = set()
     for seed in range(8):
-        out = RefinerTrainer._augment(SimpleNamespace(config=config), images, _gen(seed))
+        out = augment(images, _gen(seed), flip=True, color_jitter=0.2)
         assert torch.equal(out["rendered"], out["target"]) and torch.equal(out["rendered"], out["reference"])
-        again = RefinerTrainer._augment(SimpleNamespace(config=config), images, _gen(seed))
+        again = augment(images, _gen(seed), flip=True, color_jitter=0.2)
         assert torch.equal(again["rendered"], out["rendered"])  # a function of the sample's generator
         seen.add(bool(torch.allclose(out["rendered"].mean((1, 2)), image.mean((1, 2)))))
     assert False in seen  # the colours do change
-    off = RefinerTrainConfig(flip=False, color_jitter=0.0)
-    assert torch.equal(RefinerTrainer._augment(SimpleNamespace(config=off), images, _gen(0))["rendered"], image)
+    assert torch.equal(augment(images, _gen(0), flip=False, color_jitter=0.0)["rendered"], image)

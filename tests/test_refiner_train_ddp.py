@@ -138,7 +138,7 @@ def runs(tmp_path_factory):
 
 
 def _as_rank(trainer: RefinerTrainer, rank: int) -> RefinerTrainer:
-    """A shallow copy of a single-process trainer that believes it is `rank` of WORLD (for its `_batch` alone)."""
+    """A shallow copy of a single-process trainer that believes it is `rank` of WORLD (for its `batch` alone)."""
     clone = object.__new__(RefinerTrainer)
     clone.__dict__.update(trainer.__dict__, dist=DistInfo(rank, WORLD, rank))
     return clone
@@ -168,12 +168,12 @@ def _assert_all_equal(actual: dict, expected: dict, what: str) -> None:
 def test_ranks_draw_disjoint_halves_of_the_global_batch_with_the_single_process_crops(runs):
     _, single, _ = runs
     for step in range(STEPS):  # step 1 runs over the end of the first epoch (7 triplets)
-        whole = single._batch(step)
-        halves = [_as_rank(single, r)._batch(step) for r in range(WORLD)]
+        whole = single.batch(step)
+        halves = [_as_rank(single, r).batch(step) for r in range(WORLD)]
         for key in ("rendered", "target", "reference"):
             assert whole[key].shape == (4, 3, 16, 16)
             assert torch.equal(torch.cat([h[key] for h in halves]), whole[key]), (step, key)
-    assert sorted(single._global_indices(0) + single._global_indices(1)[:3]) == list(range(NUM_TRIPLETS))
+    assert sorted(single.global_indices(0) + single.global_indices(1)[:3]) == list(range(NUM_TRIPLETS))
 
 
 @pytest.mark.parametrize("dtype", ["fp32", "fp64"])

@@ -119,7 +119,7 @@ def test_unreadable_refiner_weights_fail_at_setup_unless_the_check_is_off(tmp_pa
         _datamanager(refiner_weights=weights)
     dm = _datamanager(refiner_weights=weights, check_refiner_at_setup=False)  # then the first round finds out
     with pytest.raises(RefinerWeightsError, match="not a readable safetensors file"):
-        dm._load_refiner(torch.device("cpu"))
+        dm.load_refiner(torch.device("cpu"))
 
 
 def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path):
@@ -146,7 +146,7 @@ def test_refiner_options_from_the_command_line_reach_the_loaded_refiner(tmp_path
     assert refiner.config.lora_rank == 4 and refiner.config.mode == "dualdiff"  # the rest is the checkpoint's
     # The datamanager builds its refiner the same way; unset options keep the checkpoint's values.
     dm = _datamanager(refiner_weights=weights, refiner=RefinerOptions(noise_strength=0.0))
-    loaded = dm._load_refiner(torch.device("cpu"))
+    loaded = dm.load_refiner(torch.device("cpu"))
     assert loaded.config.noise_strength == 0.0 and loaded.config.timestep == 199
 
 

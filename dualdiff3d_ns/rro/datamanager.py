@@ -72,7 +72,7 @@ class RRODatamanager(FullImageDatamanager):
                 CONSOLE.log(f"[RRO] checking the refiner weights ({rro.refiner_weights or 'default weights'}) at set-up")
             check_refiner_weights(rro)
             mode, validation = self._validation_views()
-            self.rro_loop = RROLoop(rro, self.pool, self._loop_train_views(), validation, mode, self._load_refiner)
+            self.rro_loop = RROLoop(rro, self.pool, self._loop_train_views(), validation, mode, self.load_refiner)
 
     # ------------------------------------------------------------------ which real views the loop uses
     def _leave_one_out(self) -> Optional[int]:
@@ -133,7 +133,9 @@ class RRODatamanager(FullImageDatamanager):
         loo = self._leave_one_out()
         return "leave-one-out", self._view_set(self.train_dataset.cameras, cache, [loo], "train (withheld)")
 
-    def _load_refiner(self, device: torch.device) -> Refiner:
+    def load_refiner(self, device: torch.device) -> Refiner:
+        """The refiner that rro.refiner_weights / rro.refiner_plugin name, built on `device` (the loop's factory: it
+        calls this at its first round)."""
         rro = self.config.rro
         options = rro.refiner.load_arguments()
         CONSOLE.log(f"[RRO] loading the refiner ({rro.refiner_mode}, {rro.refiner_weights or 'default weights'}"

@@ -200,6 +200,25 @@ def find_latest_checkpoint(output_dir: Path) -> Optional[Path]:
     return folders[-1] if folders else None
 
 
+def augment(images: Dict[str, torch.Tensor], gen: torch.Generator, flip: bool, color_jitter: float
+            ) -> Dict[str, torch.Tensor]:
+    """One sample's render / ground truth / reference, flipped (with probability 1/2 when `flip`) and colour-jittered
+    (a channel permutation and per-channel gains in 1 ± `color_jitter`) alike: one draw from `gen` for all."""
+    flip = flip and bool(torch.rand((), generator=gen) < 0.5)
+    perm = gains = None
+    if color_jitter > 0:
+        perm = torch.randperm(3, generator=gen)
+        gains = 1 + color_jitter * (2 * torch.rand(3, 1, 1, generator=gen) - 1)
+    out = {}
+    for key, image in images.items():
+        if flip:
+            image = image.flip(-1)
+        if perm is not None:
+            image = (image[perm] * gains).clamp(0, 1)
+        out[key] = image
+    return out
+
+
 class RefinerTrainer:
     """Owns the refiner, optimizer, loss, data and step; `train()` runs to `config.max_steps`."""
 
@@ -291,7 +310,7 @@ class RefinerTrainer:
         self.step = int(state["step"])
 
     # ------------------------------------------------------------------ data
-    def _global_indices(self, step: int) -> List[int]:
+    def global_indices(self, step: int) -> List[int]:
         """The triplets of global step `step`'s batch: the epochs' shuffles (seed + epoch, as DistributedSampler's)
         laid end to end, `batch_size` at a time; a function of (seed, step) only -> exact resume, any world size."""
         n, size = len(self.dataset), self.config.batch_size
@@ -301,21 +320,21 @@ class RefinerTrainer:
             order += torch.randperm(n, generator=torch.Generator().manual_seed(self.config.seed + epoch)).tolist()
         return order[first % n : first % n + size]
 
-    def _rank_positions(self) -> range:
+    def rank_positions(self) -> range:
         """This rank's positions in the global batch (contiguous: rank r has [r·B/G, (r+1)·B/G))."""
         per_rank = self.config.batch_size // self.dist.world_size
         return range(self.dist.rank * per_rank, (self.dist.rank + 1) * per_rank)
 
-    def _batch(self, step: int) -> Dict[str, torch.Tensor]:
+    def batch(self, step: int) -> Dict[str, torch.Tensor]:
         """This rank's part of global step `step`'s batch, each sample cropped with its own generator.
 
         Per-sample generators (seeded by the sample's global position, not by the rank) make the crops, and in
         `train_step` the posterior and forward noise, the same whether one process draws the whole batch or G ranks
         draw B/G samples each: DDP's averaged gradient is then the single-process one.
         """
-        indices = self._global_indices(step)
+        indices = self.global_indices(step)
         out: Dict[str, List[torch.Tensor]] = {"rendered": [], "target": [], "reference": []}
-        for pos in self._rank_positions():
+        for pos in self.rank_positions():
             item = self.dataset[indices[pos]]
             gen = torch.Generator().manual_seed(derive_seed(self.config.seed, step, pos, 0))
             h, w = item["rendered"].shape[-2:]
@@ -328,26 +347,9 @@ class RefinerTrainer:
                 # The reference is cropped at the same place when it has the view's size (it does for our triplets).
                 t, l = min(top, h - self.crop), min(left, w - self.crop)
                 crops[key] = image[:, t : t + self.crop, l : l + self.crop]
-            for key, image in self._augment(crops, gen).items():
+            for key, image in augment(crops, gen, self.config.flip, self.config.color_jitter).items():
                 out[key].append(image)
         return {k: torch.stack(v).to(self.device) for k, v in out.items()}
-
-    def _augment(self, images: Dict[str, torch.Tensor], gen: torch.Generator) -> Dict[str, torch.Tensor]:
-        """One sample's render / ground truth / reference, flipped and colour-jittered alike (one draw for all)."""
-        cfg = self.config
-        flip = cfg.flip and bool(torch.rand((), generator=gen) < 0.5)
-        perm = gains = None
-        if cfg.color_jitter > 0:
-            perm = torch.randperm(3, generator=gen)
-            gains = 1 + cfg.color_jitter * (2 * torch.rand(3, 1, 1, generator=gen) - 1)
-        out = {}
-        for key, image in images.items():
-            if flip:
-                image = image.flip(-1)
-            if perm is not None:
-                image = (image[perm] * gains).clamp(0, 1)
-            out[key] = image
-        return out
 
     # ------------------------------------------------------------------ steps
     def _autocast(self):
@@ -357,18 +359,18 @@ class RefinerTrainer:
     def train_step(self) -> Dict[str, float]:
         """One optimizer step on the global batch of `self.step`; returns the loss terms (this rank's)."""
         cfg = self.config
-        batch = self._batch(self.step)
+        batch = self.batch(self.step)
         # One noise generator per sample (a list: diffusers' randn_tensor draws row i from generator i), consumed
         # by the posterior sample and then the forward noise of that sample alone.
         noise_gens = [torch.Generator(device=self.device).manual_seed(derive_seed(cfg.seed, self.step, pos, 1))
-                      for pos in self._rank_positions()]
+                      for pos in self.rank_positions()]
         # The Gram loss crops the whole batch at one place: one draw per step (stream 2), the same on every rank.
         loss_gen = torch.Generator().manual_seed(derive_seed(cfg.seed, self.step, 0, 2))
         self.module.train()
         if cfg.stage == "autoencoder":
             # Ground truth at even global positions, renders at odd ones: the encoder must serve both.
             target = torch.stack([batch["target" if pos % 2 == 0 else "rendered"][i]
-                                  for i, pos in enumerate(self._rank_positions())])
+                                  for i, pos in enumerate(self.rank_positions())])
             with self._autocast():
                 refined, kl = self.model(target, noise_gens)
             loss, terms = self.loss(refined, target, self.step, loss_gen)
