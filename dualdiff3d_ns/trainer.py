@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
-from nerfstudio.utils import comms
+from nerfstudio.utils import comms, writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.checkpoints import CheckpointError, checkpoint_file_name, checkpoint_path, read_checkpoint
@@ -126,6 +126,18 @@ def _on_cpu(value: Any) -> Any:
 def _tuples(value: Any) -> Any:
     """random.getstate()'s nested tuples, which a checkpoint round trip may turn into lists."""
     return tuple(_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def close_event_writers() -> None:
+    """Flush and close nerfstudio's tensorboard writers and forget every event writer and pending event (the
+    module-globals of `nerfstudio.utils.writer`), so that no writer thread writes into the run folder after a failing
+    start has put it back (or into a folder that is gone), and a later run in this process starts with none."""
+    for event_writer in writer.EVENT_WRITERS:
+        backend = getattr(event_writer, "tb_writer", None)
+        if backend is not None:
+            backend.close()
+    writer.EVENT_WRITERS.clear()
+    writer.EVENT_STORAGE.clear()
 
 
 @dataclass
@@ -216,6 +228,7 @@ class DualDiff3DTrainer(Trainer):
         guard, self._start_guard = self._start_guard, None
         if guard is None:
             return True
+        close_event_writers()  # their threads would go on writing into files the undo removes
         undone = guard.restore()
         if undone:
             CONSOLE.log(f"failed start undone: {undone}")

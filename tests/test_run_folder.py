@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 from nerfstudio.scripts.train import main as ns_train_main
+from nerfstudio.utils import writer
 
 from dualdiff3d_ns.method_configs import load_preset
 from dualdiff3d_ns.model import DualDiff3DModel
@@ -96,6 +97,9 @@ def test_a_start_failing_in_its_first_iteration_leaves_the_folder_as_it_was(samp
         assert digest(run) == before
     else:
         assert not (tmp_path / "outputs").exists()
+    # The start's tensorboard writer was closed before the undo: no writer thread of it is left to write into the
+    # folder (or, when the folder is gone, to fail inside whatever this process runs next).
+    assert writer.EVENT_WRITERS == [] and writer.EVENT_STORAGE == []
 
 
 def test_a_start_failing_in_set_up_leaves_the_earlier_run_as_it_was(sample_scene, lpips_weights_dir, tmp_path):
