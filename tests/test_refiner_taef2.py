@@ -149,8 +149,9 @@ def test_released_taef2_files_reconstruct_llff_fern():
 
 
 def test_training_augmentation_changes_render_target_and_reference_alike():
-    """Flips and colour jitter (RefinerTrainConfig.flip / color_jitter, applied by trainer.augment) draw once per sample: the same flip, channel
-    permutation and gains hit the render, its ground truth and its reference, so no pixel correspondence is lost."""
+    """Flips and colour jitter (RefinerTrainConfig.flip / color_jitter, applied by trainer.augment) draw once per
+    sample: the same flip, channel permutation and gains hit the render, its ground truth and its reference, so no
+    pixel correspondence is lost."""
     from dualdiff3d_ns.refiner.train.trainer import augment
 
     image = torch.rand(3, 8, 10, generator=_gen(1))
