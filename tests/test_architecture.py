@@ -203,3 +203,18 @@ def test_every_package_error_derives_from_the_one_root():
                     and not issubclass(obj, DualDiff3DError) and f"{name}.{attr}" not in CONTROL_FLOW):
                 bad.append(f"{name}.{attr}")
     assert bad == []
+
+
+def test_the_method_configs_import_no_diffusion_library_until_a_refiner_is_built():
+    """nerfstudio imports every plugin's method configs in each ns-* command (ns-eval, ns-viewer, a plain
+    ns-train), and the time its plugin discovery takes grows with the modules already loaded: the refiner's
+    diffusers / peft stack loads only when a name that needs it is first used."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import dualdiff3d_ns.method_configs; "
+            "heavy = sorted(m for m in ('diffusers', 'peft', 'transformers') if m in sys.modules); "
+            "from dualdiff3d_ns.refiner import load_refiner, DualDiffRefiner; "
+            "print(heavy, load_refiner.__module__, DualDiffRefiner.__module__, 'diffusers' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    assert out.stdout.split() == ["[]", f"{PACKAGE}.refiner.loading", f"{PACKAGE}.refiner.model", "True"], out.stderr

@@ -4,20 +4,29 @@
     refined = refiner.refine(rendered[B,3,H,W], refs[B,3,H,W], num_samples=3, generator=g)  # [B,K,3,H,W]
 """
 
-from .attention import AppearanceProcessor, SAAStore, StructureProcessor, set_saa_processors
+import importlib
+from typing import Any
+
 from .config import DualDiffConfig, RefinerConfigError
-from .loading import (
-    DEFAULT_WEIGHTS_DIR,
-    RefinerWeightsError,
-    RefinerWeightsNotFoundError,
-    build_refiner,
-    export_difix_folder,
-    load_difix,
-    load_refiner,
-    looks_like_hub_id,
-    save_refiner,
-)
-from .model import AppearanceFeatures, DualDiffRefiner, RefinerInputError
+
+_LAZY = {
+    "AppearanceProcessor": "attention", "SAAStore": "attention", "StructureProcessor": "attention",
+    "set_saa_processors": "attention",
+    "DEFAULT_WEIGHTS_DIR": "loading", "RefinerWeightsError": "loading", "RefinerWeightsNotFoundError": "loading",
+    "build_refiner": "loading", "export_difix_folder": "loading", "load_difix": "loading", "load_refiner": "loading",
+    "looks_like_hub_id": "loading", "save_refiner": "loading",
+    "AppearanceFeatures": "model", "DualDiffRefiner": "model", "RefinerInputError": "model",
+}
+"""The package's names that need diffusers, and their modules: imported on first use (PEP 562), because
+nerfstudio imports every plugin's method configs in each ns-* command, most of which never build a refiner."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    globals()[name] = value
+    return value
 
 __all__ = [
     "AppearanceFeatures",

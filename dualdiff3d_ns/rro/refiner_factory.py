@@ -12,7 +12,8 @@ from typing import Callable, Union
 import torch
 
 from dualdiff3d_ns.torch_utils import preserved_rng
-from dualdiff3d_ns.refiner import DualDiffConfig, RefinerConfigError, load_refiner, looks_like_hub_id
+from dualdiff3d_ns import refiner as refiner_package
+from dualdiff3d_ns.refiner.config import DualDiffConfig, RefinerConfigError
 from dualdiff3d_ns.refiner.config import RUNTIME_FIELDS
 from dualdiff3d_ns.rro.config import RefinerOptions, RROConfig, RROConfigError
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
@@ -31,7 +32,7 @@ def check_refiner_weights(config: RROConfig) -> None:
     """Fail at set-up on rro.refiner_weights that is neither a local path nor (the loader's rule) a hub id; with
     rro.check_refiner_at_setup, also on weights that do not load (the loader's error names the file)."""
     weights = config.refiner_weights
-    if weights is not None and not Path(weights).expanduser().exists() and not looks_like_hub_id(weights):
+    if weights is not None and not Path(weights).expanduser().exists() and not refiner_package.looks_like_hub_id(weights):
         raise RROConfigError(f"rro.refiner_weights: {weights} does not exist (give a refiner checkpoint folder, a "
                              "Difix folder or .pkl, or a Hugging Face id such as nvidia/difix_ref)")
     if config.check_refiner_at_setup:
@@ -58,6 +59,6 @@ def make_refiner(config: RROConfig, device: Union[torch.device, str]) -> Refiner
         if config.refiner_plugin is not None:
             refiner = plugin_factory(config.refiner_plugin)(config, device)
         else:
-            refiner = load_refiner(config.refiner_weights, device=device, mode=config.refiner_mode,
+            refiner = refiner_package.load_refiner(config.refiner_weights, device=device, mode=config.refiner_mode,
                                    **config.refiner.load_arguments())
     return refiner.eval() if hasattr(refiner, "eval") else refiner
