@@ -32,7 +32,9 @@ files in .whl/ (`REFINER=1 bash benchmarks/device_prep.sh`: packed LPIPS backbon
 start from nothing in each call; their large files (f: the held-out triplets, the all-scenes refiner's checkpoints
 in float16) come back in $OUT/<step>-files/, not unpacked: give f a call of its own (at most 8 files come back).
 `--tiny` is the CPU dry run of the whole script (tests/test_gpu_campaign.py): the sample scene, tiny refiner sizes,
-a few iterations and refiner steps (step g: the CPU size only).
+a few iterations and refiner steps (step g: the CPU size only). Steps c and e there only plan their runs (the
+harness's --dry-run: scenes, methods and schedule resolved, nothing trained): their training is step b's code path
+with another scene or iteration count, and every harness run costs a training and an evaluation process.
 """
 
 from __future__ import annotations
@@ -127,13 +129,15 @@ def _py() -> str:
     return sys.executable
 
 
-def _harness(out: Path, scene: str, methods: List[str], iters: int, args: argparse.Namespace) -> List[str]:
+def _harness(out: Path, scene: str, methods: List[str], iters: int, args: argparse.Namespace,
+             plan_only: bool = False) -> List[str]:
+    """The harness on one scene; plan_only: its --dry-run (--tiny's steps c and e, see the module docstring)."""
     cmd = [_py(), "-m", HARNESS, "--out", str(out), "--data-root", str(args.data_root),
            "--scene-names", scene, "--views", "3", "--methods", *methods, "--iters", str(iters),
            "--runs-dir", str(args.runs_dir / out.stem), "--deadline-minutes", "0"]  # set when the step starts
     if args.tiny:
         cmd += TINY_HARNESS
-    return cmd
+    return cmd + (["--dry-run"] if plan_only else [])
 
 
 def plan(args: argparse.Namespace, work: Path) -> List[Step]:
@@ -160,14 +164,16 @@ def plan(args: argparse.Namespace, work: Path) -> List[Step]:
                   side_by_side([compare]), est_s=30 if tiny else 150)]
     for name, scene in scenes.items():
         methods = main if name == "b" or not tiny else main[:1]
-        cmds = [_harness(work / name / f"{scene}-{m}.jsonl", scene_of(scene), [m], iters, args) for m in methods]
+        cmds = [_harness(work / name / f"{scene}-{m}.jsonl", scene_of(scene), [m], iters, args,
+                         plan_only=tiny and name == "c") for m in methods]
         steps.append(Step(name, f"{scene}: {', '.join(methods)} at {iters} iterations", side_by_side(cmds),
                           est_s=30 if tiny else 420, shared_gpu=True))
     cmds = [_harness(work / "d" / f"{scene}-{m}.jsonl", scene_of(scene), [m], iters, args) for scene, m in drop]
     steps.append(Step("d", "DropGaussian and DualDiff3D + DropGaussian, fern and flower", side_by_side(cmds),
                       est_s=30 if tiny else 450, shared_gpu=True))
     steps.append(Step("e", "fern at the paper's 60k schedule", side_by_side([_harness(
-        work / "e" / "fern-dualdiff3d-60k.jsonl", scene_of("fern"), ["dualdiff3d"], 80 if tiny else 60_000, args)]),
+        work / "e" / "fern-dualdiff3d-60k.jsonl", scene_of("fern"), ["dualdiff3d"], 80 if tiny else 60_000, args,
+        plan_only=tiny)]),
         est_s=30 if tiny else 600))
     steps += [refiner_loso_step(args, work / "f", args.runs_dir / "f"),
               adaptation_step(args, work / "g", args.runs_dir / "g")]
