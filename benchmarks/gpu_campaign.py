@@ -59,6 +59,7 @@ from safetensors.torch import load_file, save_file
 
 from dualdiff3d_ns.jobs.adapt_refiner import AdaptRefinerConfig
 from dualdiff3d_ns.jobs.make_triplets import TripletsConfig
+from dualdiff3d_ns.refiner.config import EMBEDDED
 from dualdiff3d_ns.refiner.loading import CONFIG_FILE, WEIGHTS_FILE
 from dualdiff3d_ns.refiner.train.evaluate import RefinerEvalConfig
 from dualdiff3d_ns.refiner.train.losses import RefinerLossConfig
@@ -71,11 +72,12 @@ DEFAULT_STATE_DIR = REPO / "benchmarks" / "gpu_results"
 HARNESS = "dualdiff3d_ns.jobs.benchmarks.sparse_view"
 """The harness (dualdiff3d-sparse-view), run as ``python -m`` from the checkout: the package's code, found without
 PATH (the GPU machine's --target install has no console scripts on it)."""
-TINY_HARNESS = ["--downscale-factor", "1", "--refine-every", "20", "--validate-every", "10",
+TINY_HARNESS = ["--refiner-weights", EMBEDDED, "--downscale-factor", "1", "--refine-every", "20", "--validate-every", "10",
                 "--set", "pipeline.model.rasterizer_backend=torch", "--set", "pipeline.model.num_downscales=0",
                 "--set", "pipeline.model.num_random=500", "--set", "pipeline.model.warmup_length=5",
                 "--set", "pipeline.model.refine_every=5"]
-"""--tiny: the harness on the 80x60 sample scene with one refinement round (as tests/test_benchmarks_e2e)."""
+"""--tiny: the harness on the 80x60 sample scene with one refinement round and the embedded refiner (as
+tests/test_benchmarks_e2e)."""
 DONE = "DONE"
 """Marker file of a finished step (written only when every command of the step exited 0 within the deadline)."""
 MIN_STAGE_S = 20.0

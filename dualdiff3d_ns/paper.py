@@ -7,6 +7,9 @@ from typing import Dict, Literal, Tuple, get_args
 RefinerMode = Literal["dualdiff", "difix"]
 """The refiner's two modes: the two-branch DualDiff (SAA), and Difix-mode (one branch; the paper's ablation)."""
 REFINER_MODES = get_args(RefinerMode)
+DIFIX_HUB_ID = "nvidia/difix_ref"
+"""The refiner's initialisation: the public Difix weights (with reference view) in both branches (§DualDiff; §1: the
+"free lunch" of Difix weights in both branches before any training)."""
 
 PLAIN_ITERATIONS = 30_000
 """Plain 3DGS iterations before the first refinement round."""

@@ -27,7 +27,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dualdiff3d_ns.refiner import DEFAULT_WEIGHTS_DIR
+from dualdiff3d_ns.paper import DIFIX_HUB_ID
+from dualdiff3d_ns.refiner import EMBEDDED_PURPOSE, EMBEDDED_WEIGHTS_DIR
 from tests.conftest import BIN, HANG_S, PROGRESS_ROW, SHARED, digest
 from tests.test_data_sparse_parsers import make_blender, make_nerfstudio
 
@@ -141,7 +142,12 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
     # --- config values
     scene = _copy(sample, root, "config-values")  # one valid scene shared by the config cases
     train_case("num_random 0 (ns-train dualdiff3d)", scene, ["pipeline.model.num_random=0"], script="dualdiff3d",
-               extra=["--pipeline.model.num-random", "0"])
+               extra=["--pipeline.model.num-random", "0", "--pipeline.datamanager.rro.refiner-weights", "embedded"])
+    # The default weights (Difix by hub id) in no cache (XDG_CACHE_HOME is the suite's: HF_HOME under it) and offline.
+    train_case("default Difix weights not in the Hugging Face cache, offline", scene,
+               [f"rro.refiner_weights {DIFIX_HUB_ID}: not in the Hugging Face cache", "refiner-weights DIR",
+                f"refiner-weights embedded: {EMBEDDED_PURPOSE}", "ns-train dualdiff3d-plain"], script="dualdiff3d")
+    cases["default Difix weights not in the Hugging Face cache, offline"].env["HF_HUB_OFFLINE"] = "1"
     cases["too many training views"] = Case(
         [ns_train, "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *LLFF_TINY,
          "--split.num-train-views", "30"], ["split.num_train_views=30"], [scene], prog="ns-train")
@@ -149,7 +155,7 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
     # --- refiner weights: loaded once at set-up (rro.check_refiner_at_setup), not first read at the first round
     scene = _copy(sample, root, "refiner-weights")
     weights = root / "refiner-truncated"
-    shutil.copytree(DEFAULT_WEIGHTS_DIR, weights)
+    shutil.copytree(EMBEDDED_WEIGHTS_DIR, weights)
     tensors = weights / "model.safetensors"
     tensors.write_bytes(tensors.read_bytes()[: tensors.stat().st_size // 2])
     flag = "--pipeline.datamanager.rro.refiner-weights"

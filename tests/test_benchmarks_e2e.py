@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ITERS = 40  # 20 plain, then one refinement round (validation every 10)
 # The sample scene at 80x60: full resolution with the torch rasterizer, densification early, few Gaussians.
-TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
+TINY = ["--refiner-weights", "embedded", "--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
         "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
         "--set", "pipeline.model.warmup_length=5", "--set", "pipeline.model.refine_every=5",
         "--set", "pipeline.model.sh_degree_interval=10"]

@@ -1,24 +1,36 @@
 """Refiner weights (paper: both branches initialised from Difix): Difix layouts, our checkpoints, clear errors."""
 
 import json
+import os
+import subprocess
+import sys
 import warnings
 
 import pytest
 import torch
 from diffusers import AutoencoderKL, UNet2DConditionModel
+from huggingface_hub import constants as hub_constants
 from peft import LoraConfig
 from safetensors.torch import load_file, save_file
 
+from dualdiff3d_ns.paper import DIFIX_HUB_ID
 from dualdiff3d_ns.refiner import (
     DualDiffConfig,
     DualDiffRefiner,
+    HubWeightsUnavailableError,
     RefinerWeightsError,
     RefinerWeightsNotFoundError,
     load_refiner,
+    resolve_weights,
     save_refiner,
 )
-from dualdiff3d_ns.refiner.config import SD_TURBO_UNET_CONFIG, SD_TURBO_VAE_CONFIG
-from dualdiff3d_ns.refiner.testing import tiny_refiner, write_tiny_difix_folder, write_tiny_difix_pkl
+from dualdiff3d_ns.refiner.config import EMBEDDED, SD_TURBO_UNET_CONFIG, SD_TURBO_VAE_CONFIG
+from dualdiff3d_ns.refiner.testing import (
+    tiny_refiner,
+    write_tiny_difix_folder,
+    write_tiny_difix_pkl,
+    write_tiny_hub_cache,
+)
 from dualdiff3d_ns.refiner.vae import DIFIX_LORA_SUFFIXES, init_kwargs
 from tests.conftest import seeded_generator as _gen
 
@@ -186,8 +198,38 @@ def test_offline_hub_id_fails_with_download_instructions():
         load_refiner("nvidia/difix_ref", device="cpu", local_files_only=True)
 
 
+def test_a_hub_id_resolves_offline_from_the_hugging_face_cache(tmp_path, monkeypatch, original, views):
+    """The default weights' hub id, read from huggingface_hub's cache (HF_HUB_OFFLINE: never the network); a cache
+    without them gives one line naming the cache."""
+    snapshot = write_tiny_hub_cache(tmp_path / "hub", DIFIX_HUB_ID, original)
+    monkeypatch.setattr(hub_constants, "HF_HUB_CACHE", str(tmp_path / "hub"))  # what HF_HOME sets at import
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert resolve_weights(DIFIX_HUB_ID) == snapshot
+    assert torch.equal(_refined(load_refiner(DIFIX_HUB_ID, device="cpu"), views),
+                       _refined(load_refiner(snapshot, device="cpu"), views))
+    monkeypatch.setattr(hub_constants, "HF_HUB_CACHE", str(tmp_path / "empty"))
+    with pytest.raises(HubWeightsUnavailableError) as err:
+        resolve_weights(DIFIX_HUB_ID)
+    assert err.value.hub_id == DIFIX_HUB_ID and err.value.cache == str(tmp_path / "empty")
+    assert str(tmp_path / "empty") in str(err.value) and "\n" not in str(err.value)
+
+
+def test_hf_home_points_the_loader_at_its_cache(tmp_path):
+    """HF_HOME, as a user sets it for a fresh process: the hub id resolves to the snapshot under HF_HOME/hub."""
+    snapshot = write_tiny_hub_cache(tmp_path / "hf" / "hub", DIFIX_HUB_ID)
+    code = f"from dualdiff3d_ns.refiner import resolve_weights; print(resolve_weights({DIFIX_HUB_ID!r}))"
+    env = {**os.environ, "HF_HOME": str(tmp_path / "hf"), "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == str(snapshot), out.stderr[-2000:]
+
+
+def test_embedded_names_the_shipped_refiner(views):
+    assert torch.equal(_refined(load_refiner(EMBEDDED, device="cpu"), views),
+                       _refined(load_refiner(None, device="cpu"), views))
+
+
 def test_without_shipped_weights_no_path_builds_a_tiny_random_refiner_with_a_warning(tmp_path, monkeypatch):
-    monkeypatch.setattr("dualdiff3d_ns.refiner.loading.DEFAULT_WEIGHTS_DIR", tmp_path / "none")
+    monkeypatch.setattr("dualdiff3d_ns.refiner.loading.EMBEDDED_WEIGHTS_DIR", tmp_path / "none")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         refiner = load_refiner(None, device="cpu")
@@ -196,11 +238,11 @@ def test_without_shipped_weights_no_path_builds_a_tiny_random_refiner_with_a_war
 
 
 def test_the_shipped_default_loads_and_refines_one_image():
-    from dualdiff3d_ns.refiner.loading import DEFAULT_WEIGHTS_DIR
+    from dualdiff3d_ns.refiner.loading import EMBEDDED_WEIGHTS_DIR
 
-    files = sorted(p.name for p in DEFAULT_WEIGHTS_DIR.iterdir())
+    files = sorted(p.name for p in EMBEDDED_WEIGHTS_DIR.iterdir())
     assert files == ["config.json", "model.safetensors"]
-    assert (DEFAULT_WEIGHTS_DIR / "model.safetensors").stat().st_size <= 25 * 2**20
+    assert (EMBEDDED_WEIGHTS_DIR / "model.safetensors").stat().st_size <= 25 * 2**20
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no "random-weight" fallback warning
         refiner = load_refiner(None, device="cpu")

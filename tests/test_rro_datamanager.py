@@ -8,9 +8,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from huggingface_hub import constants as hub_constants
 
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.data.sparse_split import SparseSplitConfig
+from dualdiff3d_ns.paper import DIFIX_HUB_ID
+from dualdiff3d_ns.refiner import load_refiner
+from dualdiff3d_ns.refiner.config import EMBEDDED
+from dualdiff3d_ns.refiner.testing import write_tiny_hub_cache
 from dualdiff3d_ns.rro.config import RefinerOptions, RROConfig
 from dualdiff3d_ns.rro.datamanager import RRODatamanager, RRODatamanagerConfig, RROConfigError
 from dualdiff3d_ns.rro.refiner_factory import make_refiner
@@ -24,7 +29,7 @@ def _datamanager(test_mode: str = "val", validation: str = "held-out", **rro) ->
         dataparser=LLFFDataParserConfig(data=fern, split=SparseSplitConfig(num_train_views=3, validation=validation)),
         cache_images="gpu",  # the training device (CPU here); nerfstudio's "cpu" cache pins memory (needs CUDA)
         cache_images_type="uint8",
-        rro=RROConfig(**rro),
+        rro=RROConfig(**{"refiner_weights": EMBEDDED, **rro}),
     )
     return config.setup(device="cpu", test_mode=test_mode)
 
@@ -105,6 +110,28 @@ def test_the_pool_and_loop_state_ride_in_the_state_dict_and_load_weights_only(tm
 def test_missing_refiner_weights_fail_at_setup_naming_the_field(tmp_path):
     with pytest.raises(RROConfigError, match="rro.refiner_weights"):
         _datamanager(refiner_weights=tmp_path / "no-such-weights")
+
+
+def test_the_default_difix_weights_come_from_the_hub_cache_or_stop_set_up_with_the_ways_on(tmp_path, monkeypatch):
+    """rro.refiner_weights defaults to the paper's Difix weights by hub id: read from huggingface_hub's cache at
+    set-up; not there and not downloadable (HF_HUB_OFFLINE here), one line names the three ways on."""
+    assert RROConfig().refiner_weights == DIFIX_HUB_ID
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(hub_constants, "HF_HUB_CACHE", str(tmp_path / "empty"))
+    for check in (True, False):  # the hub check runs even where the load at set-up is switched off
+        with pytest.raises(RROConfigError) as err:
+            _datamanager(refiner_weights=DIFIX_HUB_ID, check_refiner_at_setup=check)
+        line = str(err.value)
+        assert "\n" not in line and line.startswith(
+            f"rro.refiner_weights {DIFIX_HUB_ID}: not in the Hugging Face cache ({tmp_path / 'empty'})"), line
+        flag = "--pipeline.datamanager.rro.refiner-weights"
+        assert all(way in line for way in (f"{flag} DIR", f"{flag} embedded: ", "ns-train dualdiff3d-plain")), line
+    snapshot = write_tiny_hub_cache(tmp_path / "hub", DIFIX_HUB_ID)
+    monkeypatch.setattr(hub_constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    dm = _datamanager(refiner_weights=DIFIX_HUB_ID)  # loads (and drops) the cached tiny Difix at set-up
+    loaded, direct = dm.load_refiner(torch.device("cpu")), load_refiner(snapshot, device="cpu")
+    assert loaded.state_dict().keys() == direct.state_dict().keys()
+    assert all(torch.equal(v, direct.state_dict()[k]) for k, v in loaded.state_dict().items())
 
 
 def test_unreadable_refiner_weights_fail_at_setup_unless_the_check_is_off(tmp_path):

@@ -19,6 +19,7 @@ pytestmark = pytest.mark.slow
 
 ITERS, MID = 100, 50  # rounds at 40, 60, 80; a checkpoint at 50, inside round 0's validation window
 FLAGS = [
+    "--pipeline.datamanager.rro.refiner-weights", "embedded",  # the package's refiner (the default, Difix, is not here)
     "--vis", "tensorboard", "--logging.steps-per-log", "1",
     "--steps-per-eval-image", "1000", "--steps-per-eval-all-images", "100000",
     "--save-only-latest-checkpoint", "False",

@@ -17,6 +17,7 @@ from nerfstudio.engine.optimizers import Optimizers
 
 from dualdiff3d_ns.method_configs import _optimizers
 from dualdiff3d_ns.model import DualDiff3DModelConfig
+from dualdiff3d_ns.paper import DIFIX_HUB_ID
 from dualdiff3d_ns.rro.cdw import CONFIDENCE_TERMS, CDWConfig
 from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
@@ -243,7 +244,7 @@ def test_loop_state_round_trips_through_a_weights_only_checkpoint(tmp_path):
     assert other.state_dict()["history"] == loop.state_dict()["history"]
     assert other.rounds_done == [0] and other.pseudo_active and other.monitor.state_dict() == loop.monitor.state_dict()
     assert [other.pseudo_view_index(s) for s in range(50)] == [loop.pseudo_view_index(s) for s in range(50)]
-    assert state["loop"]["refiner"] == {"weights": None, "mode": "dualdiff"}
+    assert state["loop"]["refiner"] == {"weights": DIFIX_HUB_ID, "mode": "dualdiff"}  # referenced, never stored
     assert not math.isnan(other.baseline_psnr)
 
 

@@ -41,7 +41,8 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": ""}
 
 def _command(scene: Path, out: Path, iterations: int, *extra: str) -> list:
     return [str(BIN / "ns-train"), "dualdiff3d", "--data", str(scene), "--output-dir", str(out), "--timestamp", "run",
-            "--machine.seed", "3", "--max-num-iterations", str(iterations), *extra, *FLAGS, *DATA]
+            "--machine.seed", "3", "--max-num-iterations", str(iterations),
+            "--pipeline.datamanager.rro.refiner-weights", "embedded", *extra, *FLAGS, *DATA]
 
 
 def _run(cmd: list, cwd: Path) -> None:

@@ -20,3 +20,4 @@ overrides:
   pipeline.datamanager.rro.refine_every: 50
   pipeline.datamanager.rro.validate_every: 10
   pipeline.datamanager.rro.psf.num_candidates: 4
+  pipeline.datamanager.rro.refiner_weights: embedded  # the refiner shipped in the package, trained on this family

@@ -29,7 +29,7 @@ from dualdiff3d_ns.config_fields import set_field
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.jobs.make_triplets import TripletsConfig, make_triplets
 from dualdiff3d_ns.presets import PresetError, preset_overrides
-from dualdiff3d_ns.refiner.loading import DEFAULT_WEIGHTS_DIR
+from dualdiff3d_ns.refiner.loading import EMBEDDED_WEIGHTS_DIR
 from dualdiff3d_ns.refiner.train.trainer import RefinerTrainConfig, RefinerTrainer, TrainConfigError
 
 RECIPE = "adapt-refiner"
@@ -98,7 +98,7 @@ def adapt_refiner(config: AdaptRefinerConfig) -> Path:
                               seed=config.seed, leave_one_out=True)
     manifest = make_triplets(triplets)
     train = dataclasses.replace(config.train, triplets=manifest, output_dir=out_dir / "refiner", seed=config.seed,
-                                init_weights=config.base_weights or DEFAULT_WEIGHTS_DIR)
+                                init_weights=config.base_weights or EMBEDDED_WEIGHTS_DIR)
     RefinerTrainer(train).train()
     return Path(train.output_dir) / "final"
 

@@ -1,20 +1,21 @@
 """DualDiff refiner (paper §DualDiff): two-branch one-step SD-Turbo model with Structure-Appearance Attention.
 
-    refiner = load_refiner(path_or_none, device=..., mode="dualdiff" | "difix")
+    refiner = load_refiner("nvidia/difix_ref" | folder | "embedded", device=..., mode="dualdiff" | "difix")
     refined = refiner.refine(rendered[B,3,H,W], refs[B,3,H,W], num_samples=3, generator=g)  # [B,K,3,H,W]
 """
 
 import importlib
 from typing import Any
 
-from .config import DualDiffConfig, RefinerConfigError
+from .config import EMBEDDED, EMBEDDED_PURPOSE, DualDiffConfig, RefinerConfigError
 
 _LAZY = {
     "AppearanceProcessor": "attention", "SAAStore": "attention", "StructureProcessor": "attention",
     "set_saa_processors": "attention",
-    "DEFAULT_WEIGHTS_DIR": "loading", "RefinerWeightsError": "loading", "RefinerWeightsNotFoundError": "loading",
+    "EMBEDDED_WEIGHTS_DIR": "loading",
+    "HubWeightsUnavailableError": "loading", "RefinerWeightsError": "loading", "RefinerWeightsNotFoundError": "loading",
     "build_refiner": "loading", "export_difix_folder": "loading", "load_difix": "loading", "load_refiner": "loading",
-    "looks_like_hub_id": "loading", "save_refiner": "loading",
+    "looks_like_hub_id": "loading", "resolve_weights": "loading", "save_refiner": "loading",
     "AppearanceFeatures": "model", "DualDiffRefiner": "model", "RefinerInputError": "model",
 }
 """The package's names that need diffusers, and their modules: imported on first use (PEP 562), because
@@ -31,8 +32,11 @@ def __getattr__(name: str) -> Any:
 __all__ = [
     "AppearanceFeatures",
     "AppearanceProcessor",
-    "DEFAULT_WEIGHTS_DIR",
     "DualDiffConfig",
+    "EMBEDDED",
+    "EMBEDDED_PURPOSE",
+    "EMBEDDED_WEIGHTS_DIR",
+    "HubWeightsUnavailableError",
     "DualDiffRefiner",
     "RefinerConfigError",
     "RefinerInputError",
@@ -45,6 +49,7 @@ __all__ = [
     "load_difix",
     "load_refiner",
     "looks_like_hub_id",
+    "resolve_weights",
     "save_refiner",
     "set_saa_processors",
 ]

@@ -8,7 +8,9 @@ Formats read (the Difix layouts as released by nv-tlabs/Difix3D; docs/refiner.md
   never imported;
 - Difix's training `.pkl` (torch.save dict: full UNet, VAE LoRA + skip weights only) plus a base folder
   (sd-turbo or a Difix folder) for the VAE base weights and the text encoder;
-- a Hugging Face hub id for either folder kind, downloaded when the machine is online.
+- a Hugging Face hub id for either folder kind, read from huggingface_hub's cache (HF_HOME, HF_HUB_OFFLINE) or
+  downloaded into it;
+- `embedded` (or None): the small refiner shipped in the package (EMBEDDED_WEIGHTS_DIR).
 """
 
 from __future__ import annotations
@@ -24,10 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from huggingface_hub import constants as hub_constants
+from huggingface_hub import snapshot_download
 
 from dualdiff3d_ns.errors import DualDiff3DError, first_line
 from dualdiff3d_ns.torch_utils import default_device
-from .config import DualDiffConfig
+from .config import EMBEDDED, DualDiffConfig
 from .model import PROMPT_TOKENS, DualDiffRefiner
 from .vae import LORA_ADAPTER
 
@@ -35,8 +39,9 @@ FORMAT_TAG = "dualdiff3d-refiner"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-# The shipped default checkpoint (our format, package data); what load_refiner(None) loads.
-DEFAULT_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights" / "default"
+EMBEDDED_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights" / EMBEDDED
+"""That refiner's checkpoint (our format, package data): a small DualDiff trained on procedural scenes
+(docs/refiner.md, 'The embedded refiner')."""
 
 DIFIX_FOLDER_LAYOUT = (
     "model_index.json, unet/config.json + unet/diffusion_pytorch_model.safetensors, "
@@ -66,6 +71,14 @@ class RefinerWeightsError(DualDiff3DError, ValueError):
 
 class RefinerWeightsNotFoundError(DualDiff3DError, FileNotFoundError):
     """A weights path (or a file it must contain) does not exist."""
+
+
+class HubWeightsUnavailableError(RefinerWeightsNotFoundError):
+    """A hub id that is not in huggingface_hub's cache and could not be downloaded into it."""
+
+    def __init__(self, message: str, hub_id: str, cache: str, reason: str):
+        super().__init__(message)
+        self.hub_id, self.cache, self.reason = hub_id, cache, reason
 
 
 # ---------------------------------------------------------------------------------------------- building
@@ -466,8 +479,10 @@ def looks_like_hub_id(path: str | os.PathLike) -> bool:
     return bool(_HUB_ID.match(text)) and not text.startswith((".", "~"))
 
 
-def _resolve(path: str | os.PathLike, local_files_only: bool | None, what: str) -> Path:
-    """A local path as is; a hub id downloaded (online) or one clear error (offline / not found)."""
+def resolve_weights(path: str | os.PathLike, local_files_only: bool | None = None,
+                    what: str = "refiner weights") -> Path:
+    """A local path as is; a hub id as its folder in huggingface_hub's cache (HF_HOME; downloaded into it unless
+    local_files_only or HF_HUB_OFFLINE), or HubWeightsUnavailableError."""
     local = Path(path).expanduser()
     if local.exists():
         return local
@@ -477,8 +492,6 @@ def _resolve(path: str | os.PathLike, local_files_only: bool | None, what: str) 
     if local_files_only is None:
         local_files_only = os.environ.get("HF_HUB_OFFLINE", "").lower() in ("1", "true", "yes", "on")
     try:
-        from huggingface_hub import snapshot_download
-
         folder = snapshot_download(
             text,
             local_files_only=local_files_only,
@@ -486,11 +499,12 @@ def _resolve(path: str | os.PathLike, local_files_only: bool | None, what: str) 
             ignore_patterns=["*.fp16.*", "*.ckpt", "*.onnx*", "*.msgpack", "*.h5"],
         )
     except Exception as err:
-        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise RefinerWeightsNotFoundError(
-            f"{what} '{text}' is not a local path and could not be fetched from the Hugging Face hub "
-            f"({type(err).__name__}: {reason[:240]}). On a machine with network run "
-            f"`hf download {text} --local-dir <dir>` and pass that local folder instead."
+        reason = f"{type(err).__name__}: {first_line(err, limit=400).split('. ')[0].rstrip('.')}"  # its first sentence
+        cache = hub_constants.HF_HUB_CACHE
+        raise HubWeightsUnavailableError(
+            f"{what} '{text}' is not a local path, not in the Hugging Face cache ({cache}) and could not be "
+            f"downloaded ({reason}). On a machine with network run `hf download {text} --local-dir <dir>` and pass "
+            "that local folder instead.", text, cache, reason,
         ) from None
     return Path(folder)
 
@@ -510,8 +524,8 @@ def load_difix(
     overrides: DualDiffConfig fields (mode, noise_strength, ...).
     """
     device = torch.device(device) if device is not None else default_device()
-    resolved = _resolve(path, local_files_only, "Difix weights")
-    base = _resolve(base_model, local_files_only, "base model") if base_model is not None else None
+    resolved = resolve_weights(path, local_files_only, "Difix weights")
+    base = resolve_weights(base_model, local_files_only, "base model") if base_model is not None else None
     if resolved.is_file():
         return _load_difix_pkl(resolved, device, overrides, base)
     if _is_difix_folder(resolved):
@@ -529,27 +543,27 @@ def load_refiner(
     local_files_only: bool | None = None,
     **overrides,
 ) -> DualDiffRefiner:
-    """Load a refiner from our checkpoint, a Difix folder / .pkl / hub id, or (None) the default weights.
+    """Load a refiner from our checkpoint, a Difix folder / .pkl / hub id, or the embedded weights.
 
-    `mode` and `overrides` replace DualDiffConfig fields. With path=None the package default checkpoint
-    (`dualdiff3d_ns/refiner/weights/default/`, the shipped small DualDiff, docs/refiner.md) is loaded; if that
-    folder is missing (e.g. removed from an install), a tiny random-weight refiner is built with a warning.
+    `mode` and `overrides` replace DualDiffConfig fields. With path "embedded" or None the package's checkpoint
+    (EMBEDDED_WEIGHTS_DIR, the small DualDiff of docs/refiner.md) is loaded; if that folder is missing (e.g.
+    removed from an install), a tiny random-weight refiner is built with a warning.
     """
     if mode is not None:
         overrides["mode"] = mode
     device = torch.device(device) if device is not None else default_device()
-    if path is None:
-        if _is_our_checkpoint(DEFAULT_WEIGHTS_DIR):
-            return _load_ours(DEFAULT_WEIGHTS_DIR, device, overrides)
+    if path is None or str(path) == EMBEDDED:
+        if _is_our_checkpoint(EMBEDDED_WEIGHTS_DIR):
+            return _load_ours(EMBEDDED_WEIGHTS_DIR, device, overrides)
         warnings.warn(
-            f"no default DualDiff weights in {DEFAULT_WEIGHTS_DIR}: building a TINY RANDOM-WEIGHT refiner "
+            f"no embedded DualDiff weights in {EMBEDDED_WEIGHTS_DIR}: building a TINY RANDOM-WEIGHT refiner "
             "whose outputs are meaningless; pass a Difix folder (e.g. a local copy of nvidia/difix_ref) or one "
             "of our checkpoints for real refinement",
             stacklevel=2,
         )
         overrides.setdefault("size", "tiny")
         return build_refiner(DualDiffConfig.from_dict(overrides, source="load_refiner arguments"), device=device)
-    resolved = _resolve(path, local_files_only, "refiner weights")
+    resolved = resolve_weights(path, local_files_only, "refiner weights")
     if resolved.is_file() and resolved.suffix in (".safetensors", ".json"):
         folder = next((f for f in (resolved.parent, resolved.parent.parent)
                        if _is_our_checkpoint(f) or _is_difix_folder(f)), None)

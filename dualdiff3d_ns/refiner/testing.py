@@ -72,6 +72,17 @@ def write_tiny_difix_folder(
     return path, refiner
 
 
+def write_tiny_hub_cache(cache: str | Path, hub_id: str, refiner: DualDiffRefiner | None = None) -> Path:
+    """A tiny Difix folder as huggingface_hub's cache holds a download of `hub_id` (HF_HOME/hub:
+    models--owner--name/refs/main naming snapshots/<commit>/); returns the snapshot folder."""
+    repo = Path(cache) / f"models--{hub_id.replace('/', '--')}"
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    snapshot, _ = write_tiny_difix_folder(repo / "snapshots" / commit, refiner)
+    (repo / "refs").mkdir(parents=True, exist_ok=True)
+    (repo / "refs" / "main").write_text(commit)
+    return snapshot
+
+
 def write_tiny_difix_pkl(
     pkl_path: str | Path, base_dir: str | Path, refiner: DualDiffRefiner | None = None
 ) -> tuple[Path, Path, DualDiffRefiner]:

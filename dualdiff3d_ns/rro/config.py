@@ -16,6 +16,7 @@ from typing_extensions import Doc
 from dualdiff3d_ns.config_fields import field_docstrings
 
 from dualdiff3d_ns.paper import (
+    DIFIX_HUB_ID,
     NUM_REFINE_SAMPLES,
     PLAIN_ITERATIONS,
     REFINE_EVERY,
@@ -91,9 +92,12 @@ class RROConfig:
     """K: refinements per novel view; their mean is I_refine and their variance gives C_var (paper: 3)."""
     refine_batch_size: int = 4
     """Novel views refined in one refiner call (each with its K samples); lower it if the refiner runs out of memory."""
-    refiner_weights: Optional[Path] = None
-    """Refiner checkpoint folder given to dualdiff3d_ns.refiner.load_refiner (None: its default). Referenced, never
-    copied into scene checkpoints."""
+    refiner_weights: Optional[str] = DIFIX_HUB_ID
+    """The refiner's weights, given to dualdiff3d_ns.refiner.load_refiner: a Hugging Face hub id (default: the
+    paper's initialisation, Difix weights in both branches, from huggingface_hub's cache or downloaded into it), a
+    local Difix folder or .pkl, one of our checkpoint folders, or "embedded" (the small refiner shipped in the
+    package, trained on procedural scenes only; None, in configs of earlier versions, means the same). A hub id
+    that cannot be had stops the run at set-up. Referenced, never copied into scene checkpoints."""
     refiner_plugin: Optional[str] = None
     """"package.module:factory" of a refiner that is not a weights file, built as factory(rro_config, device) ->
     Refiner, with rro.refiner_weights as its argument file (e.g. the benchmark's teacher,

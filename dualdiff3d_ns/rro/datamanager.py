@@ -28,7 +28,13 @@ from dualdiff3d_ns.geometry import make_cameras
 from dualdiff3d_ns.rro.config import RROConfig, RROConfigError
 from dualdiff3d_ns.rro.loop import RROLoop
 from dualdiff3d_ns.rro.pool import PseudoViewPool
-from dualdiff3d_ns.rro.refiner_factory import check_refiner_options, check_refiner_weights, make_refiner
+from dualdiff3d_ns.rro.refiner_factory import (
+    check_refiner_options,
+    check_refiner_weights,
+    make_refiner,
+    refiner_notice,
+    weights_label,
+)
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
 from dualdiff3d_ns.rro.views import ViewSet
 
@@ -69,7 +75,7 @@ class RRODatamanager(FullImageDatamanager):
         if test_mode == "val" and rro.enabled:
             check_refiner_options(rro.refiner)
             if rro.check_refiner_at_setup:
-                CONSOLE.log(f"[RRO] checking the refiner weights ({rro.refiner_weights or 'default weights'}) at set-up")
+                CONSOLE.log(f"[RRO] checking the refiner weights ({weights_label(rro)}) at set-up")
             check_refiner_weights(rro)
             mode, validation = self._validation_views()
             self.rro_loop = RROLoop(rro, self.pool, self._loop_train_views(), validation, mode, self.load_refiner)
@@ -138,12 +144,11 @@ class RRODatamanager(FullImageDatamanager):
         calls this at its first round)."""
         rro = self.config.rro
         options = rro.refiner.load_arguments()
-        CONSOLE.log(f"[RRO] loading the refiner ({rro.refiner_mode}, {rro.refiner_weights or 'default weights'}"
+        CONSOLE.log(f"[RRO] loading the refiner ({rro.refiner_mode}, {weights_label(rro)}"
                     + (f", {options}" if options else "") + ")")
-        if rro.refiner_weights is None:
-            CONSOLE.log("[yellow][RRO] no rro.refiner_weights: the embedded small refiner does not beat its input "
-                        "renders on held-out views (docs/refiner.md, 'Shipped default'); validation and rollback "
-                        "limit the damage. Pass Difix weights for the paper's refiner")
+        notice = refiner_notice(rro)
+        if notice is not None:
+            CONSOLE.log(f"[yellow][RRO] {notice}")
         return make_refiner(rro, device)
 
     # ------------------------------------------------------------------ training

@@ -37,6 +37,7 @@ from dualdiff3d_ns.rro.config import RROConfig
 from dualdiff3d_ns.rro.guard import RollbackGuard
 from dualdiff3d_ns.rro.pipeline import SceneSurgery
 from dualdiff3d_ns.rro.pool import PseudoViewPool
+from dualdiff3d_ns.rro.refiner_factory import weights_label
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
 from dualdiff3d_ns.rro.round import RefinementRound
 from dualdiff3d_ns.rro.schedule import MixingSchedule, RROSchedule
@@ -117,7 +118,7 @@ class RROLoop:
         return (
             f"[RRO] {rounds}; {len(self.train_views)} training views; validation on {self.validation_mode} views "
             f"{self.validation_views.indices} ({len(self.validation_views)}); refiner {self.config.refiner_mode} "
-            f"({self.config.refiner_weights or 'default weights'}); PSF {'on' if self.config.psf.enabled else 'off (random poses)'}; "
+            f"({weights_label(self.config)}); PSF {'on' if self.config.psf.enabled else 'off (random poses)'}; "
             f"CDW {'on' if self.config.cdw.enabled else 'off (M = 1)'}"
         )
 

@@ -7,16 +7,19 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
-from typing import Callable, Union
+from typing import TYPE_CHECKING, Callable, Union
 
 import torch
 
+from dualdiff3d_ns import refiner as refiner_package  # its diffusers-backed names load on first use
+from dualdiff3d_ns.paper import DIFIX_HUB_ID
+from dualdiff3d_ns.refiner.config import EMBEDDED, EMBEDDED_PURPOSE, RUNTIME_FIELDS, DualDiffConfig, RefinerConfigError
 from dualdiff3d_ns.torch_utils import preserved_rng
-from dualdiff3d_ns import refiner as refiner_package
-from dualdiff3d_ns.refiner.config import DualDiffConfig, RefinerConfigError
-from dualdiff3d_ns.refiner.config import RUNTIME_FIELDS
 from dualdiff3d_ns.rro.config import RefinerOptions, RROConfig, RROConfigError
 from dualdiff3d_ns.rro.refiner_protocol import Refiner
+
+if TYPE_CHECKING:
+    from dualdiff3d_ns.refiner.loading import HubWeightsUnavailableError
 
 
 def check_refiner_options(options: RefinerOptions) -> None:
@@ -29,14 +32,44 @@ def check_refiner_options(options: RefinerOptions) -> None:
 
 
 def check_refiner_weights(config: RROConfig) -> None:
-    """Fail at set-up on rro.refiner_weights that is neither a local path nor (the loader's rule) a hub id; with
-    rro.check_refiner_at_setup, also on weights that do not load (the loader's error names the file)."""
+    """Fail at set-up on rro.refiner_weights that is neither a local path, "embedded" nor (the loader's rule) a hub
+    id; on a hub id that is not in huggingface_hub's cache and cannot be downloaded (one line naming the three ways
+    on); with rro.check_refiner_at_setup, also on weights that do not load (the loader's error names the file)."""
     weights = config.refiner_weights
-    if weights is not None and not Path(weights).expanduser().exists() and not refiner_package.looks_like_hub_id(weights):
+    local = weights is None or str(weights) == EMBEDDED or Path(weights).expanduser().exists()
+    if not local and not refiner_package.looks_like_hub_id(weights):
         raise RROConfigError(f"rro.refiner_weights: {weights} does not exist (give a refiner checkpoint folder, a "
-                             "Difix folder or .pkl, or a Hugging Face id such as nvidia/difix_ref)")
+                             f"Difix folder or .pkl, a Hugging Face id such as {DIFIX_HUB_ID}, or "
+                             f"{EMBEDDED})")
+    if not local and config.refiner_plugin is None:
+        try:
+            refiner_package.resolve_weights(weights)
+        except refiner_package.HubWeightsUnavailableError as err:
+            raise RROConfigError(weights_unavailable(err)) from None
     if config.check_refiner_at_setup:
         make_refiner(config, "cpu")  # every file read and fitted to its layout, then dropped; the round loads it again
+
+
+def weights_unavailable(err: HubWeightsUnavailableError) -> str:
+    """The one line of a run whose hub weights cannot be had: what failed and the three ways on."""
+    flag = "--pipeline.datamanager.rro.refiner-weights"
+    return (f"rro.refiner_weights {err.hub_id}: not in the Hugging Face cache ({err.cache}) and it cannot be "
+            f"downloaded ({err.reason}). Choose one: a local copy ({flag} DIR), the embedded refiner ({flag} "
+            f"{EMBEDDED}: {EMBEDDED_PURPOSE}), or plain 3DGS (ns-train "
+            "dualdiff3d-plain)")
+
+
+def weights_label(config: RROConfig) -> str:
+    """rro.refiner_weights as the logs name it (None, in configs of earlier versions: the embedded refiner)."""
+    return str(config.refiner_weights or EMBEDDED)
+
+
+def refiner_notice(config: RROConfig) -> str | None:
+    """What a run with the embedded refiner is told when it loads it (None for any other refiner)."""
+    if config.refiner_plugin is not None or weights_label(config) != EMBEDDED:
+        return None
+    return (f"the embedded refiner is {EMBEDDED_PURPOSE}: it knows only that family of scenes "
+            f"(docs/refiner.md, 'The embedded refiner'). On photos use Difix weights (the default, {DIFIX_HUB_ID})")
 
 
 def plugin_factory(spec: str) -> Callable[[RROConfig, Union[torch.device, str]], Refiner]:

@@ -8,6 +8,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 
 from dualdiff3d_ns.paper import TOTAL_ITERATIONS
 from dualdiff3d_ns.presets import preset_overrides
+from dualdiff3d_ns.refiner.config import EMBEDDED
 
 from .schema import MAIN_METHODS, PAPER_VIEWS
 
@@ -34,6 +35,8 @@ class Scale:
     common: Mapping[str, Any] = field(default_factory=dict)
     """--set fields of the scale (a --set of the same field wins)."""
     jobs: int = 1
+    refiner_weights: Optional[str] = None
+    """rro.refiner_weights of the RRO methods (None: the methods' default, Difix weights by hub id)."""
 
 
 CPU_TABLE = ("dualdiff3d-plain", "dualdiff3d-difix", "dualdiff3d", "dualdiff3d-trainval", "dropgaussian",
@@ -57,6 +60,8 @@ SCALES: Dict[str, Scale] = {
         # DropGaussian's ramp r_t = 0.2 t / T over the whole run (its presets carry the paper's T = 10k).
         common={**CPU_MODEL, "pipeline.model.drop_rate_ramp": CPU_ITERATIONS},
         jobs=2,
+        # A 2-core machine cannot run Difix weights in 60 minutes (nor download them here): the package's own.
+        refiner_weights=EMBEDDED,
     ),
 }
 """Named benchmark sizes (--scale)."""

@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--plain-iters", type=int, default=None, help="iterations before the first round (default iters/2)")
     add("--refine-every", type=int, default=None, help="iterations between rounds (default: 15 rounds, 2000 at 60k)")
     add("--validate-every", type=int, default=None, help="iterations between validations (default refine-every/4)")
-    add("--refiner-weights", default=None, help="rro.refiner_weights of the RRO methods")
+    add("--refiner-weights", default=None,
+        help="rro.refiner_weights of the RRO methods (default: the scale's; paper: the methods' default, Difix)")
     add("--downscale-factor", type=int, default=None,
         help="LLFF images_N, read at 8/N of images_8 past 8 (default: the scale's; paper: the dataparser's 8)")
     add("--set", dest="common", action="append", default=[], metavar="KEY=VALUE",
@@ -123,7 +124,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             schedule=Schedule(args.iters if args.iters is not None else scale.iterations, args.plain_iters,
                               args.refine_every, args.validate_every),
             common={**scale.common, **_parse_set(args.common)},
-            refiner_weights=args.refiner_weights,
+            refiner_weights=args.refiner_weights if args.refiner_weights is not None else scale.refiner_weights,
             downscale_factor=args.downscale_factor if args.downscale_factor is not None else scale.downscale_factor,
             jobs=jobs,
             scale=args.scale,

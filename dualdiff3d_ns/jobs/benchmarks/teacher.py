@@ -73,7 +73,7 @@ class TeacherSpec:
     jitter: float = 1.0
     """Per-sample spread relative to the corruption's size |D − teacher| (0: K identical samples)."""
     refiner_weights: Optional[str] = None
-    """corruption "refiner": the real refiner's rro.refiner_weights (None: the package's default refiner)."""
+    """corruption "refiner": the real refiner's rro.refiner_weights (None: the embedded refiner)."""
     quality_log: Optional[Path] = None
     """JSON lines, one per refined view: PSNR of I_refine and I_low against the teacher (None: not written)."""
 
