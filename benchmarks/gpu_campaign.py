@@ -72,12 +72,11 @@ DEFAULT_STATE_DIR = REPO / "benchmarks" / "gpu_results"
 HARNESS = "dualdiff3d_ns.jobs.benchmarks.sparse_view"
 """The harness (dualdiff3d-sparse-view), run as ``python -m`` from the checkout: the package's code, found without
 PATH (the GPU machine's --target install has no console scripts on it)."""
-TINY_HARNESS = ["--refiner-weights", EMBEDDED, "--downscale-factor", "1", "--refine-every", "20", "--validate-every", "10",
+TINY_HARNESS = ["--downscale-factor", "1", "--refine-every", "20", "--validate-every", "10",
                 "--set", "pipeline.model.rasterizer_backend=torch", "--set", "pipeline.model.num_downscales=0",
                 "--set", "pipeline.model.num_random=500", "--set", "pipeline.model.warmup_length=5",
                 "--set", "pipeline.model.refine_every=5"]
-"""--tiny: the harness on the 80x60 sample scene with one refinement round and the embedded refiner (as
-tests/test_benchmarks_e2e)."""
+"""--tiny: the harness on the 80x60 sample scene with one refinement round (as tests/test_benchmarks_e2e)."""
 DONE = "DONE"
 """Marker file of a finished step (written only when every command of the step exited 0 within the deadline)."""
 MIN_STAGE_S = 20.0
@@ -136,7 +135,8 @@ def _harness(out: Path, scene: str, methods: List[str], iters: int, args: argpar
     """The harness on one scene; plan_only: its --dry-run (--tiny's steps c and e, see the module docstring)."""
     cmd = [_py(), "-m", HARNESS, "--out", str(out), "--data-root", str(args.data_root),
            "--scene-names", scene, "--views", "3", "--methods", *methods, "--iters", str(iters),
-           "--runs-dir", str(args.runs_dir / out.stem), "--deadline-minutes", "0"]  # set when the step starts
+           "--runs-dir", str(args.runs_dir / out.stem), "--deadline-minutes", "0",  # set when the step starts
+           "--refiner-weights", EMBEDDED]  # the device machine has no network, so no Difix copy
     if args.tiny:
         cmd += TINY_HARNESS
     return cmd + (["--dry-run"] if plan_only else [])
