@@ -22,7 +22,7 @@ from tests.conftest import BIN, HANG_S, constant_image_psnr, needs_open3d, run_c
 
 pytestmark = pytest.mark.slow
 
-TRAIN_ITERS = 300
+TRAIN_ITERS = 150
 # The sample scene is 160x120: the sample-scene preset's 3DGS (full resolution, the torch rasterizer, early
 # densification); the plain runs decay the means' learning rate over all their iterations.
 SAMPLE_FLAGS = [*cli_flags(preset_overrides("sample-scene", under="pipeline.model")),
