@@ -36,14 +36,14 @@ def check_refiner_weights(config: RROConfig) -> None:
     id; on a hub id that is not in huggingface_hub's cache and cannot be downloaded (one line naming the three ways
     on); with rro.check_refiner_at_setup, also on weights that do not load (the loader's error names the file)."""
     weights = config.refiner_weights
-    local = weights is None or str(weights) == EMBEDDED or Path(weights).expanduser().exists()
-    if not local and not refiner_package.looks_like_hub_id(weights):
+    on_disk = weights is None or str(weights) == EMBEDDED or Path(weights).expanduser().exists()
+    if not on_disk and not refiner_package.looks_like_hub_id(weights):
         raise RROConfigError(f"rro.refiner_weights: {weights} does not exist (give a refiner checkpoint folder, a "
                              f"Difix folder or .pkl, a Hugging Face id such as {DIFIX_HUB_ID}, or "
                              f"{EMBEDDED})")
-    if not local and config.refiner_plugin is None:
+    if not on_disk and config.refiner_plugin is None:
         try:
-            refiner_package.resolve_weights(weights)
+            refiner_package.resolve_weights(weights, config.refiner.local_files_only)
         except refiner_package.HubWeightsUnavailableError as err:
             raise RROConfigError(weights_unavailable(err)) from None
     if config.check_refiner_at_setup:
