@@ -441,7 +441,8 @@ def scenes(sample_scene, tmp_path_factory):
 CASE_NAMES = [
     "missing data folder", "poses_bounds.npy missing", "truncated PNG", "truncated JPEG", "16-bit PNG",
     "RGBA with transparent pixels", "only the first image of another size", "degenerate (all-zero) rotation",
-    "num_random 0 (ns-train dualdiff3d)", "too many training views", "failing start reusing --timestamp",
+    "num_random 0 (ns-train dualdiff3d)", "default Difix weights not in the Hugging Face cache, offline",
+    "too many training views", "failing start reusing --timestamp",
     "refine --out is --input", "refine --out is --input spelled another way", "refine --out is --ref",
     "dualdiff3d-sample --num-views 1", "dualdiff3d-seed-weights from an empty folder", "LPIPS backbone missing",
     "truncated refiner weights", "refiner weights file given for its folder", "a .pkl that is not a Difix checkpoint",
