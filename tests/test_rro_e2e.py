@@ -114,7 +114,7 @@ def test_checkpoints_hold_the_pool_and_rro_state_but_not_the_refiner(trained):
     pool, loop = extra["pool"], extra["loop"]
     assert loop["rounds_done"] == [0] and len(pool["images"]) == len(pool["confidence_masks"]) == pool["rounds"].numel()
     assert loop["rollback_state"]["round"] == 0 and loop["rollback_state"]["step"] == 40
-    assert loop["refiner"] == {"weights": None, "mode": "dualdiff"}
+    assert loop["refiner"] == {"weights": "embedded", "mode": "dualdiff"}  # referenced by name
     assert all(k.startswith("_model.") or k.startswith("datamanager.") for k in state)
     assert not any("unet" in k or "vae" in k or "refiner" in k for k in state)
 
