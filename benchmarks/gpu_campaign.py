@@ -32,9 +32,10 @@ files in .whl/ (`REFINER=1 bash benchmarks/device_prep.sh`: packed LPIPS backbon
 start from nothing in each call; their large files (f: the held-out triplets, the all-scenes refiner's checkpoints
 in float16) come back in $OUT/<step>-files/, not unpacked: give f a call of its own (at most 8 files come back).
 `--tiny` is the CPU dry run of the whole script (tests/test_gpu_campaign.py): the sample scene, tiny refiner sizes,
-a few iterations and refiner steps (step g: the CPU size only). Steps c and e there only plan their runs (the
-harness's --dry-run: scenes, methods and schedule resolved, nothing trained): their training is step b's code path
-with another scene or iteration count, and every harness run costs a training and an evaluation process.
+a few iterations and refiner steps (step g: the CPU size only). Step b trains DualDiff3D alone there, and steps c,
+d and e only plan their runs (the harness's --dry-run: scenes, methods and schedule resolved, nothing trained): their
+training is step b's code path with another scene, method or iteration count, every harness run costs a training
+and an evaluation process, and tests/test_benchmarks_e2e trains the harness's runs themselves.
 """
 
 from __future__ import annotations
@@ -154,8 +155,8 @@ def plan(args: argparse.Namespace, work: Path) -> List[Step]:
     main = ["dualdiff3d-plain", "dualdiff3d-plain-init-random", "dualdiff3d-difix", "dualdiff3d", "splatfacto"]
     drop = [(scene, m) for scene in ("fern", "flower") for m in ("dropgaussian", "dropgaussian-dualdiff3d")]
     scenes = {"b": "fern", "c": "flower"}
-    if tiny:  # the CPU dry run: every step, one or two runs each (splatfacto calls .cuda(): GPU only)
-        main, drop = ["dualdiff3d-plain", "dualdiff3d"], [("fern", "dropgaussian-dualdiff3d")]
+    if tiny:  # the CPU dry run: every step, one run each (splatfacto calls .cuda(): GPU only)
+        main, drop = ["dualdiff3d"], [("fern", "dropgaussian-dualdiff3d")]
     scene_of = (lambda s: args.tiny_scene) if tiny else (lambda s: s)  # noqa: E731
     compare = [_py(), str(REPO / "benchmarks" / "train_compare.py"), "--data", str(args.data_root / scene_of("fern")),
                "--views", "3", "--iters", "20" if tiny else "3000", "--output-dir", str(args.runs_dir / "s"),
@@ -170,7 +171,8 @@ def plan(args: argparse.Namespace, work: Path) -> List[Step]:
                          plan_only=tiny and name == "c") for m in methods]
         steps.append(Step(name, f"{scene}: {', '.join(methods)} at {iters} iterations", side_by_side(cmds),
                           est_s=30 if tiny else 420, shared_gpu=True))
-    cmds = [_harness(work / "d" / f"{scene}-{m}.jsonl", scene_of(scene), [m], iters, args) for scene, m in drop]
+    cmds = [_harness(work / "d" / f"{scene}-{m}.jsonl", scene_of(scene), [m], iters, args, plan_only=tiny)
+            for scene, m in drop]
     steps.append(Step("d", "DropGaussian and DualDiff3D + DropGaussian, fern and flower", side_by_side(cmds),
                       est_s=30 if tiny else 450, shared_gpu=True))
     steps.append(Step("e", "fern at the paper's 60k schedule", side_by_side([_harness(

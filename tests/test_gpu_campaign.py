@@ -1,8 +1,8 @@
 """CPU dry run of the GPU campaign (issue 15): every step runs at tiny sizes, packs its folder into <step>.tar with a
 status file, the tars unpack into the state folder (less the command logs), and a second call skips every committed
 step. The refiner steps (f: leave-one-scene-out, g: scene adaptation) run their stages in order, score every
-complete checkpoint and bring back the step's large files beside the tars. Steps c and e only plan their harness
-runs there (step b trains the same code path)."""
+complete checkpoint and bring back the step's large files beside the tars. Steps c, d and e only plan their harness
+runs there (step b trains DualDiff3D through the same code path)."""
 
 from __future__ import annotations
 
@@ -51,7 +51,8 @@ def test_tiny_campaign_runs_every_step_packs_it_and_skips_it_once_committed(tmp_
     assert {"a/refiner_latency.json", "a/DONE", "a/step.json", "a/logs/run-cmd0.log"} <= names
     # f: the held-out fold scored with the untrained base and every complete checkpoint of its training (4 steps,
     # saved every 2); the all-scenes refiner's checkpoints back in float16 beside the tars.
-    for step, run_id in (("c", "sample-3v-dualdiff3d-plain-s0"), ("e", "sample-3v-dualdiff3d-s0")):
+    for step, run_id in (("c", "sample-3v-dualdiff3d-s0"), ("d", "sample-3v-dropgaussian-dualdiff3d-s0"),
+                         ("e", "sample-3v-dualdiff3d-s0")):
         with tarfile.open(tmp_path / "out1" / f"{step}.tar") as tar:
             planned = tar.extractfile(f"{step}/logs/run-cmd0.log").read().decode()
         assert "1 to do" in planned and f"1/1 {run_id}" in planned and "$ " in planned, planned[-2000:]
