@@ -20,8 +20,8 @@ from dualdiff3d_ns.paper import NUM_REFINE_SAMPLES, REFINER_MODES, RefinerMode
 EMBEDDED = "embedded"
 """The weights name of the refiner shipped in the package (what load_refiner("embedded") and load_refiner(None) load;
 its folder: loading.EMBEDDED_WEIGHTS_DIR)."""
-EMBEDDED_PURPOSE = "a demo for the procedural sample scenes"
-"""What the embedded refiner is good for, in the words every message about it uses."""
+EMBEDDED_PURPOSE = "a demo for procedural scenes"
+"""What the embedded refiner is good for, in five words every message about it uses."""
 
 # diffusers `UNet2DConditionModel` config of sd-turbo (= SD 2.1 layout; `attention_head_dim` holds head counts).
 SD_TURBO_UNET_CONFIG: dict[str, Any] = {
