@@ -133,7 +133,7 @@ def _py() -> str:
 
 def _harness(out: Path, scene: str, methods: List[str], iters: int, args: argparse.Namespace,
              plan_only: bool = False) -> List[str]:
-    """The harness on one scene; plan_only: its --dry-run (--tiny's steps c and e, see the module docstring)."""
+    """The harness on one scene; plan_only: its --dry-run (--tiny's steps c, d and e, see the module docstring)."""
     cmd = [_py(), "-m", HARNESS, "--out", str(out), "--data-root", str(args.data_root),
            "--scene-names", scene, "--views", "3", "--methods", *methods, "--iters", str(iters),
            "--runs-dir", str(args.runs_dir / out.stem), "--deadline-minutes", "0",  # set when the step starts

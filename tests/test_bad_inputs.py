@@ -79,12 +79,14 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
     refine, make_sample = str(BIN / "dualdiff3d-refine"), str(BIN / "dualdiff3d-sample")
     cases: Dict[str, Case] = {}
 
-    def train_case(name: str, scene: Path, expect: List[str], script: str = "dualdiff3d-train", extra=()) -> None:
+    def train_case(name: str, scene: Path, expect: List[str], script: str = "dualdiff3d-train", extra=(),
+                   env=None) -> None:
         if script == "dualdiff3d-train":
             cmd = [dd_train, "sample-scene", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *extra]
         else:
             cmd = [ns_train, script, "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *extra, *LLFF_TINY]
-        cases[name] = Case(cmd, expect, [scene], prog="dualdiff3d-train" if script == "dualdiff3d-train" else "ns-train")
+        cases[name] = Case(cmd, expect, [scene], env=env or {},
+                           prog="dualdiff3d-train" if script == "dualdiff3d-train" else "ns-train")
 
     # --- the scene folder
     train_case("missing data folder", root / "no-such-scene", ["no-such-scene: data directory not found"])
@@ -146,8 +148,8 @@ def _build_cases(sample: Path, root: Path) -> Dict[str, Case]:
     # The default weights (Difix by hub id) in no cache (XDG_CACHE_HOME is the suite's: HF_HOME under it) and offline.
     train_case("default Difix weights not in the Hugging Face cache, offline", scene,
                [f"rro.refiner_weights {DIFIX_HUB_ID}: not in the Hugging Face cache", "refiner-weights DIR",
-                f"refiner-weights embedded: {EMBEDDED_PURPOSE}", "ns-train dualdiff3d-plain"], script="dualdiff3d")
-    cases["default Difix weights not in the Hugging Face cache, offline"].env["HF_HUB_OFFLINE"] = "1"
+                f"refiner-weights embedded: {EMBEDDED_PURPOSE}", "ns-train dualdiff3d-plain"], script="dualdiff3d",
+               env={"HF_HUB_OFFLINE": "1"})
     cases["too many training views"] = Case(
         [ns_train, "dualdiff3d-plain", "--data", str(scene), "--output-dir", str(out), *NS_FLAGS, *LLFF_TINY,
          "--split.num-train-views", "30"], ["split.num_train_views=30"], [scene], prog="ns-train")

@@ -29,27 +29,5 @@ def __getattr__(name: str) -> Any:
     globals()[name] = value
     return value
 
-__all__ = [
-    "AppearanceFeatures",
-    "AppearanceProcessor",
-    "DualDiffConfig",
-    "EMBEDDED",
-    "EMBEDDED_PURPOSE",
-    "EMBEDDED_WEIGHTS_DIR",
-    "HubWeightsUnavailableError",
-    "DualDiffRefiner",
-    "RefinerConfigError",
-    "RefinerInputError",
-    "RefinerWeightsError",
-    "RefinerWeightsNotFoundError",
-    "SAAStore",
-    "StructureProcessor",
-    "build_refiner",
-    "export_difix_folder",
-    "load_difix",
-    "load_refiner",
-    "looks_like_hub_id",
-    "resolve_weights",
-    "save_refiner",
-    "set_saa_processors",
-]
+
+__all__ = sorted(["DualDiffConfig", "EMBEDDED", "EMBEDDED_PURPOSE", "RefinerConfigError", *_LAZY])

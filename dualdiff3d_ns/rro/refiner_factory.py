@@ -36,18 +36,21 @@ def check_refiner_weights(config: RROConfig) -> None:
     id; on a hub id that is not in huggingface_hub's cache and cannot be downloaded (one line naming the three ways
     on); with rro.check_refiner_at_setup, also on weights that do not load (the loader's error names the file)."""
     weights = config.refiner_weights
-    on_disk = weights is None or str(weights) == EMBEDDED or Path(weights).expanduser().exists()
+    on_disk = weights_label(config) == EMBEDDED or Path(weights).expanduser().exists()
     if not on_disk and not refiner_package.looks_like_hub_id(weights):
         raise RROConfigError(f"rro.refiner_weights: {weights} does not exist (give a refiner checkpoint folder, a "
                              f"Difix folder or .pkl, a Hugging Face id such as {DIFIX_HUB_ID}, or "
                              f"{EMBEDDED})")
-    if not on_disk and config.refiner_plugin is None:
-        try:
+    hub = not on_disk and config.refiner_plugin is None
+    try:
+        if config.check_refiner_at_setup:  # every file read and fitted to its layout (a hub id resolved on the way),
+            make_refiner(config, "cpu")  # then dropped; the round loads it again
+        elif hub:
             refiner_package.resolve_weights(weights, config.refiner.local_files_only)
-        except refiner_package.HubWeightsUnavailableError as err:
-            raise RROConfigError(weights_unavailable(err)) from None
-    if config.check_refiner_at_setup:
-        make_refiner(config, "cpu")  # every file read and fitted to its layout, then dropped; the round loads it again
+    except refiner_package.HubWeightsUnavailableError as err:
+        if not hub or err.hub_id != str(weights):  # e.g. rro.refiner.base_model's hub id: the loader's own line
+            raise
+        raise RROConfigError(weights_unavailable(err)) from None
 
 
 def weights_unavailable(err: HubWeightsUnavailableError) -> str:
