@@ -13,6 +13,10 @@ from typing import Any, Dict
 from dualdiff3d_ns.errors import DualDiff3DError
 
 
+RRO = "pipeline.datamanager.rro"
+"""Where the RRO loop's config (dualdiff3d_ns.rro.config.RROConfig) sits in a method's TrainerConfig."""
+
+
 class ConfigFieldError(DualDiff3DError, ValueError):
     """A dotted field does not exist on the config, or the value given for it has the wrong type."""
 

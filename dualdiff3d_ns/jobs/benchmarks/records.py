@@ -11,11 +11,12 @@ import subprocess
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
+from dualdiff3d_ns.config_fields import RRO
 from dualdiff3d_ns.jobs.run_files import RunFilesError, test_view_pair
 
 from .events import read_events, read_rro_summary, teacher_candidates
 from .plan import PlannedRun, Settings
-from .schema import IMAGE_KEYS, METRIC_FIELDS, RRO, SCHEMA_VERSION, teacher_row
+from .schema import IMAGE_KEYS, METRIC_FIELDS, SCHEMA_VERSION, teacher_row
 from .triage import read_segments
 
 

@@ -11,16 +11,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Tuple
 
+from dualdiff3d_ns.config_fields import RRO
 from dualdiff3d_ns.errors import DualDiff3DError
 
 SCHEMA_VERSION = 1
 """Version of the JSON line; records of another version are refused."""
 PAPER_VIEWS = (3, 6, 9)
 """Training view counts of the paper's LLFF table."""
-
-RRO = "pipeline.datamanager.rro"
-"""Where the RRO loop's config (dualdiff3d_ns.rro.config.RROConfig) sits in a method's TrainerConfig."""
-
 
 class BenchmarkError(DualDiff3DError, ValueError):
     """A benchmark setting, scene or result file is unusable; the message names it."""

@@ -34,13 +34,14 @@ import time
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence
 
+from dualdiff3d_ns.config_fields import RRO
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 
 from .bundle import write_bundle
 from .plan import DEFAULT_RUNS_DIR, Schedule, Settings, find_scenes, matrix
 from .report import summary_table
 from .scales import SCALES
-from .schema import ABLATION, ABLATION_VIEWS, MAIN_METHODS, METHODS, PAPER_VIEWS, RRO, BenchmarkError
+from .schema import ABLATION, ABLATION_VIEWS, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError
 from .supervise import run_matrix
 
 

@@ -16,6 +16,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+from dualdiff3d_ns.config_fields import RRO
+
 from .plan import (
     PlannedRun,
     Run,
@@ -30,7 +32,7 @@ from .plan import (
     train_command,
 )
 from .records import card_name, collect, error_record, git_commit
-from .schema import RRO, append_record, read_records, teacher_row
+from .schema import append_record, read_records, teacher_row
 from .triage import append_segment, checkpoint_steps, training_state
 
 
