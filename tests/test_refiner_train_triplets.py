@@ -11,7 +11,16 @@ import pytest
 import torch
 from PIL import Image
 
-from dualdiff3d_ns.jobs.make_triplets import TripletsConfig, make_triplets, usable_view_counts
+from dualdiff3d_ns.config_fields import RRO
+from dualdiff3d_ns.jobs.make_triplets import (
+    TripletsConfig,
+    make_triplets,
+    plain_overrides,
+    procedural_scenes,
+    run_config,
+    usable_view_counts,
+)
+from dualdiff3d_ns.presets import preset_overrides
 from dualdiff3d_ns.refiner.train import TripletDataset, TripletsError, read_manifest
 
 torch.set_num_threads(1)
@@ -193,3 +202,30 @@ def test_explicit_training_views_must_be_non_test_images():
     assert sparse_split_indices(10, SparseSplitConfig(train_views=[2, 5], val_views=[3]))["val"] == [3]
     with pytest.raises(DataError, match=r"val_views=\[5\].*bad: \[5\]"):  # a training view cannot validate
         sparse_split_indices(10, SparseSplitConfig(train_views=[2, 5], val_views=[5]))
+
+
+def test_a_dualdiff3d_preset_gives_the_plain_runs_its_model_and_schedule_but_not_its_loop(tmp_path):
+    """`--model-preset sample-scene` (the embedded refiner's triplets): the preset's model fields reach the plain
+    runs, its RRO fields are dropped (plain 3DGS has no loop), and the job's own fields win over the preset's."""
+    preset = preset_overrides("sample-scene")
+    assert any(k.startswith(RRO + ".") for k in preset)
+    assert not any(k.startswith(RRO) for k in plain_overrides(preset))
+    config = TripletsConfig(out_dir=tmp_path, model_preset="sample-scene", iterations=40, rasterizer_backend="torch",
+                            procedural_scenes=1, procedural_views=NUM_IMAGES, procedural_size=[32, 24])
+    built = run_config(procedural_scenes(config)[0], 3, config, NUM_IMAGES, tmp_path / "runs")
+    assert built.pipeline.model.num_random == preset["pipeline.model.num_random"]
+    assert built.pipeline.model.stop_split_at == preset["pipeline.model.stop_split_at"]
+    assert built.max_num_iterations == 40 and built.optimizers["means"]["scheduler"].max_steps == 40
+    assert built.pipeline.datamanager.dataparser.split.num_train_views == 3  # the job's split, not the preset's 6
+    assert not hasattr(built.pipeline.datamanager, "rro")
+
+
+def test_procedural_scenes_start_at_the_first_seed(tmp_path):
+    config = TripletsConfig(out_dir=tmp_path, procedural_scenes=2, procedural_first_seed=5, procedural_views=4,
+                            procedural_size=[32, 24])
+    scenes = procedural_scenes(config)
+    assert [s.name for s in scenes] == ["procedural-005", "procedural-006"]
+    seed0 = procedural_scenes(TripletsConfig(out_dir=tmp_path / "zero", procedural_scenes=1, procedural_views=4,
+                                             procedural_size=[32, 24]))[0]
+    image = lambda scene: np.asarray(Image.open(sorted((scene / "images").iterdir())[0]))  # noqa: E731
+    assert not np.array_equal(image(scenes[0]), image(seed0))

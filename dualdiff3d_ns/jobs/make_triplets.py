@@ -17,7 +17,7 @@ import sys
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -26,6 +26,7 @@ import yaml
 from nerfstudio.data.datasets.base_dataset import InputDataset
 from nerfstudio.utils import writer
 
+from dualdiff3d_ns.config_fields import RRO
 from dualdiff3d_ns.data.blender_sparse_dataparser import BlenderSparseDataParserConfig
 from dualdiff3d_ns.data.llff_dataparser import LLFFDataParserConfig
 from dualdiff3d_ns.data.sample_scene import SampleSceneConfig, write_sample_scene
@@ -54,7 +55,10 @@ class TripletsConfig:
     scenes: List[Path] = field(default_factory=list)
     """Scene folders: LLFF (poses_bounds.npy + images/) or Blender/NeRF-synthetic (transforms_*.json)."""
     procedural_scenes: int = 0
-    """Also generate this many procedural scenes (`dualdiff3d-sample`, seeds 0..K-1) into out_dir/procedural/."""
+    """Also generate this many procedural scenes (`dualdiff3d-sample`, seeds S..S+K-1, S = procedural_first_seed)
+    into out_dir/procedural/."""
+    procedural_first_seed: int = 0
+    """Seed S of the first procedural scene (the README's sample scene is seed 0: start above it to keep it unseen)."""
     procedural_views: int = 24
     """Views (images) of each procedural scene."""
     procedural_size: List[int] = field(default_factory=lambda: [160, 120])
@@ -74,8 +78,9 @@ class TripletsConfig:
     """`pipeline.model.rasterizer_backend`: auto (gsplat on CUDA), gsplat or torch."""
     model_preset: Optional[str] = None
     """Preset (a shipped name or a .yaml) whose overrides every run gets first, e.g. refiner-triplets (the refiner
-    data's CPU recipe, docs/experiments/2026-12-15-taef2-loso.md); None: dualdiff3d-plain's defaults. Its method is
-    ignored (runs are plain); this job's own fields (rasterizer_backend, iterations) and model_overrides win over it."""
+    data's CPU recipe, docs/experiments/2026-12-15-taef2-loso.md); None: dualdiff3d-plain's defaults. Its method and
+    RRO fields are ignored (runs are plain); this job's own fields (rasterizer_backend, iterations, the split) and
+    model_overrides win over it."""
     model_overrides: Dict[str, str] = field(default_factory=dict)
     """Extra dotted TrainerConfig overrides of every run (after model_preset's), values in YAML
     (e.g. --model-overrides pipeline.model.num_random 5000)."""
@@ -177,13 +182,31 @@ def load_run(entry: Dict, config: TripletsConfig, triplets_dir: Path, scratch_di
     return trainer.pipeline, _dataparser(scene, views, config, num_images, train, val)
 
 
+def plain_overrides(overrides: Dict[str, Any]) -> Dict[str, Any]:
+    """A preset's overrides without its RRO loop's fields: the runs are plain 3DGS, which has no loop (so a
+    DualDiff3D preset such as sample-scene gives its model and schedule, e.g. the embedded refiner's triplets)."""
+    return {k: v for k, v in overrides.items() if k != RRO and not k.startswith(RRO + ".")}
+
+
 def _run_trainer(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path,
                  train_views: Optional[List[int]] = None, timestamp: Optional[str] = None,
                  val_views: Optional[List[int]] = None, load_dir: Optional[Path] = None):
     """The set-up nerfstudio trainer of one plain 3DGS run (from `load_dir`'s newest checkpoint if given)."""
+    trainer_config = run_config(scene, num_views, config, num_images, run_dir, train_views, timestamp, val_views)
+    trainer_config.load_dir = load_dir
+    trainer = trainer_config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
+def run_config(scene: Path, num_views: int, config: TripletsConfig, num_images: int, run_dir: Path,
+               train_views: Optional[List[int]] = None, timestamp: Optional[str] = None,
+               val_views: Optional[List[int]] = None):
+    """The TrainerConfig of one plain 3DGS run: dualdiff3d-plain, then model_preset, then this job's fields."""
     trainer_config = build_trainer_config("dualdiff3d-plain")
     if config.model_preset is not None:  # first: this job's own fields below (iterations, backend, ...) win over it
-        apply_overrides(trainer_config, preset_overrides(config.model_preset), source=str(config.model_preset))
+        apply_overrides(trainer_config, plain_overrides(preset_overrides(config.model_preset)),
+                        source=str(config.model_preset))
     trainer_config.pipeline.datamanager.dataparser = _dataparser(scene, num_views, config, num_images, train_views,
                                                                  val_views)
     trainer_config.pipeline.datamanager.data = scene
@@ -199,10 +222,7 @@ def _run_trainer(scene: Path, num_views: int, config: TripletsConfig, num_images
     trainer_config.pipeline.model.rasterizer_backend = config.rasterizer_backend
     overrides = {k: yaml.safe_load(v) if isinstance(v, str) else v for k, v in config.model_overrides.items()}
     apply_overrides(trainer_config, overrides, source="TripletsConfig.model_overrides")
-    trainer_config.load_dir = load_dir
-    trainer = trainer_config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    return trainer
+    return trainer_config
 
 
 def _to_uint8(image: torch.Tensor) -> np.ndarray:
@@ -271,7 +291,7 @@ def procedural_scenes(config: TripletsConfig) -> List[Path]:
     """The procedural scenes of `config` (written once; an existing one is reused)."""
     width, height = config.procedural_size
     scenes = []
-    for seed in range(config.procedural_scenes):
+    for seed in range(config.procedural_first_seed, config.procedural_first_seed + config.procedural_scenes):
         folder = Path(config.out_dir) / "procedural" / f"procedural-{seed:03d}"
         if not (folder / "poses_bounds.npy").is_file():
             write_sample_scene(SampleSceneConfig(out_dir=folder, num_views=config.procedural_views, width=width,
