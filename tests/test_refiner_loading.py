@@ -101,6 +101,18 @@ def test_our_checkpoint_round_trip_is_bit_exact(tmp_path, original, views):
     assert torch.equal(_refined(original, views), _refined(loaded, views))
 
 
+def test_a_float16_checkpoint_is_half_the_file_and_loads_back_as_float32(tmp_path, original, views):
+    save_refiner(original, tmp_path / "fp32")
+    save_refiner(original, tmp_path / "fp16", dtype=torch.float16)
+    size32, size16 = ((tmp_path / d / "model.safetensors").stat().st_size for d in ("fp32", "fp16"))
+    assert size16 < 0.55 * size32
+    loaded = load_refiner(tmp_path / "fp16", device="cpu", merge_lora=False)
+    a, b = original.state_dict(), loaded.state_dict()
+    assert all(b[k].dtype == a[k].dtype for k in a)  # cast back to the configured dtype
+    assert all(torch.equal(b[k], a[k].half().to(a[k].dtype)) for k in a if a[k].is_floating_point())
+    torch.testing.assert_close(_refined(loaded, views), _refined(original, views), atol=5e-3, rtol=0)
+
+
 def test_difix_folder_loads_both_branches_from_the_difix_unet(difix_folder, original, views):
     loaded = load_refiner(difix_folder, device="cpu")  # LoRA unmerged on disk, merged after loading
     assert loaded.vae.lora_merged

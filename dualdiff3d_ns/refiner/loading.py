@@ -23,7 +23,7 @@ import pickle
 import re
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import torch
 from huggingface_hub import constants as hub_constants
@@ -112,8 +112,10 @@ def _build_empty(config: DualDiffConfig) -> DualDiffRefiner:
 
 
 # ---------------------------------------------------------------------------------------------- our format
-def save_refiner(refiner: DualDiffRefiner, path: str | os.PathLike) -> Path:
-    """Write `path/config.json` + `path/model.safetensors` (weights in their current dtype: exact round trip)."""
+def save_refiner(refiner: DualDiffRefiner, path: str | os.PathLike, dtype: Optional[torch.dtype] = None) -> Path:
+    """Write `path/config.json` + `path/model.safetensors`. `dtype` None: the weights in their current dtype (an
+    exact round trip); else the floating-point tensors stored in `dtype` (e.g. torch.float16: half the file; the
+    load casts them back to the configured dtype)."""
     from safetensors.torch import save_file
 
     if refiner.vae.lora_merged:
@@ -123,6 +125,8 @@ def save_refiner(refiner: DualDiffRefiner, path: str | os.PathLike) -> Path:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu").contiguous() for k, v in refiner.state_dict().items()}
+    if dtype is not None:
+        state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
     save_file(state, str(path / WEIGHTS_FILE), metadata={"format": "pt", "producer": FORMAT_TAG})
     meta = {"format": FORMAT_TAG, "format_version": FORMAT_VERSION, "config": refiner.config.to_dict()}
     (path / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")

@@ -60,7 +60,7 @@ class RefinerTrainConfig:
     """Start from these weights (Difix folder / .pkl / our checkpoint, as load_refiner reads them; paper: Difix);
     None = a random-weight refiner of `size` (from scratch)."""
     size: Literal["sd-turbo", "small", "taef2", "tiny"] = "sd-turbo"
-    """Layout of a from-scratch refiner (ignored with init_weights). "taef2": the shipped default's, small UNets on
+    """Layout of a from-scratch refiner (ignored with init_weights). "taef2": the embedded refiner's, small UNets on
     the pretrained TAEF2 autoencoder (needs autoencoder_weights; the one step is skip-connected, `latent_skip`)."""
     autoencoder_weights: Optional[Path] = None
     """size "taef2" from scratch: folder holding taef2_encoder.pth and taef2_decoder.pth (madebyollin/taesd, MIT),
@@ -118,6 +118,9 @@ class RefinerTrainConfig:
     """Loss weights (paper: 1 · L2 + 1 · LPIPS + 0.1 · Gram)."""
     mixed_precision: bool = True
     """bf16 autocast on CUDA with fp32 master weights (no effect on CPU)."""
+    final_dtype: Literal["float32", "float16"] = "float32"
+    """Storage dtype of the weights written to final/ (checkpoints keep float32): float16 halves the file (the
+    embedded refiner's 11.5 MB instead of 23 MB); the load casts them back."""
     steps_per_save: int = 1000
     """Write a checkpoint every this many steps (and at the end)."""
     steps_per_log: int = 20
@@ -413,7 +416,7 @@ class RefinerTrainer:
         if cfg.stage == "autoencoder":
             self.calibrate_latent_scale()
         if self.dist.is_main:
-            save_refiner(self.refiner, Path(cfg.output_dir) / "final")
+            save_refiner(self.refiner, Path(cfg.output_dir) / "final", dtype=getattr(torch, cfg.final_dtype))
         if self.writer is not None:
             self.writer.flush()
         return last
