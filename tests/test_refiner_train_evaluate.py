@@ -61,6 +61,6 @@ def test_bad_refiner_entries_give_one_clear_error(triplet_dir, tmp_path, capsys)
         parse_refiners(["just-a-path"])
     with pytest.raises(EvalConfigError, match="duplicate"):
         parse_refiners(["a=x", "a=y"])
-    assert parse_refiners(["shipped=default"]) == [("shipped", None)]
+    assert parse_refiners(["shipped=default", "e=embedded"]) == [("shipped", "embedded"), ("e", "embedded")]
     assert main(["--triplets", str(triplet_dir), "--refiners", f"x={tmp_path / 'missing'}", "--device", "cpu"]) == 2
     assert "dualdiff3d-eval-refiner: error:" in capsys.readouterr().err

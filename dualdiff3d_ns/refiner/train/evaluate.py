@@ -27,6 +27,7 @@ from dualdiff3d_ns.errors import DualDiff3DError, report_error
 from dualdiff3d_ns.paper import NUM_REFINE_SAMPLES
 from dualdiff3d_ns.perceptual import ensure_backbone
 from dualdiff3d_ns.torch_utils import default_device
+from ..config import EMBEDDED
 from ..loading import load_refiner
 from .triplets import TripletDataset
 
@@ -44,8 +45,9 @@ class RefinerEvalConfig:
     triplets: Path = Path("triplets")
     """Triplet folder (or its manifest.json) made by `dualdiff3d-make-triplets`."""
     refiners: List[str] = field(default_factory=list)
-    """NAME=PATH entries: weights as `load_refiner` reads them (our checkpoint, Difix folder / .pkl); PATH
-    "default" = the package's shipped checkpoint. Each runs in the mode its checkpoint was trained in."""
+    """NAME=PATH entries: weights as `load_refiner` reads them (our checkpoint, Difix folder / .pkl, hub id, or
+    "embedded": the package's embedded refiner; "default", the older name of the latter, still means it). Each runs
+    in the mode its checkpoint was trained in."""
     split: str = "eval"
     """Which triplets: "eval" (held out from training) or "train"."""
     num_samples: int = NUM_REFINE_SAMPLES
@@ -70,16 +72,17 @@ class RefinerEvalConfig:
             raise EvalConfigError("RefinerEvalConfig.num_samples and batch_size must be >= 1")
 
 
-def parse_refiners(entries: List[str]) -> List[Tuple[str, Optional[str]]]:
-    """["name=path", ...] -> [(name, path or None for the shipped default)], names unique."""
-    out: List[Tuple[str, Optional[str]]] = []
+def parse_refiners(entries: List[str]) -> List[Tuple[str, str]]:
+    """["name=path", ...] -> [(name, path)], names unique ("default" -> "embedded")."""
+    out: List[Tuple[str, str]] = []
     for entry in entries:
         name, sep, path = entry.partition("=")
         if not sep or not name or not path:
-            raise EvalConfigError(f"--refiners entry {entry!r}: expected NAME=PATH (PATH 'default' = shipped weights)")
+            raise EvalConfigError(f"--refiners entry {entry!r}: expected NAME=PATH (PATH '{EMBEDDED}' = the embedded "
+                                  "refiner)")
         if name in {n for n, _ in out} or name == DEGRADED:
             raise EvalConfigError(f"--refiners: duplicate name {name!r}")
-        out.append((name, None if path == "default" else path))
+        out.append((name, EMBEDDED if path == "default" else path))
     return out
 
 
@@ -130,7 +133,7 @@ def evaluate(config: RefinerEvalConfig) -> Dict[str, Any]:
     info: Dict[str, Any] = {}
     for name, path in refiners:
         refiner = load_refiner(path, device=device)
-        info[name] = {"weights": path or "default", "mode": refiner.config.mode,
+        info[name] = {"weights": path, "mode": refiner.config.mode,
                       "params_m": round(sum(p.numel() for p in refiner.parameters()) / 1e6, 3)}
         generator = torch.Generator(device=device).manual_seed(config.seed)
         rows: List[Dict[str, float]] = []
