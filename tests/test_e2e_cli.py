@@ -17,7 +17,13 @@ import numpy as np
 import pytest
 import torch
 
+from nerfstudio.utils.eval_utils import eval_setup
+
+from dualdiff3d_ns.jobs.make_triplets import render_triplets
 from dualdiff3d_ns.presets import cli_flags, preset_overrides
+from dualdiff3d_ns.refiner import load_refiner
+from dualdiff3d_ns.refiner.config import EMBEDDED
+from dualdiff3d_ns.refiner.train.evaluate import Metrics
 from tests.conftest import BIN, HANG_S, constant_image_psnr, needs_open3d, run_cli as run, shared_path
 
 pytestmark = pytest.mark.slow
@@ -30,6 +36,9 @@ SAMPLE_FLAGS = [*cli_flags(preset_overrides("sample-scene", under="pipeline.mode
 
 
 SAMPLE_SPLIT = cli_flags(preset_overrides("sample-scene"), under="pipeline.datamanager.dataparser")  # after llff-data
+EMBEDDED_MARGIN_DB = 0.3
+"""What the embedded refiner must add to the renders of the sample scene's unseen views (measured on the dev VM:
+31.92 -> 32.75 dB over 5 views, LPIPS 0.0213 -> 0.0184)."""
 FERN_MARGIN_DB = 3.0
 """What 30 iterations on fern's 3 views must gain over the training views' mean colour on its test views (measured:
 16.63 dB against 12.10 dB)."""
@@ -89,6 +98,29 @@ def test_eval_reports_metrics_and_training_learns(workdir, sample_scene, trained
     print(f"sample scene test PSNR: untrained {before['psnr']:.2f} dB -> trained {after['psnr']:.2f} dB")
     assert after["psnr"] >= before["psnr"] + 3.0
     assert after["lpips"] < before["lpips"]
+
+
+def test_the_embedded_refiner_improves_the_renders_of_the_sample_scene_it_never_saw(trained):
+    """The embedded refiner is trained on procedural scenes of other seeds than the README's sample scene
+    (benchmarks/embedded_refiner.sh: seeds 1-16, plain runs of the sample-scene model, 3 and 6 views, 150
+    iterations). This module's run is such a run of the sample scene itself: on every view it did not train on, the
+    mean of K = 3 refinements (the loop's I_refine) must beat the render in PSNR and in LPIPS (ns-eval's metrics)."""
+    _, pipeline, _, _ = eval_setup(trained, test_mode="test")
+    arrays, _ = render_triplets(pipeline, pipeline.datamanager.config.dataparser)
+    tensor = lambda key: torch.from_numpy(arrays[key]).permute(0, 3, 1, 2).float() / 255  # noqa: E731
+    rendered, target, reference = tensor("rendered"), tensor("target"), tensor("reference")
+    refiner = load_refiner(EMBEDDED, device="cpu")
+    generator = torch.Generator().manual_seed(0)
+    refined = torch.cat([refiner.refine(rendered[i:i + 6], reference[i:i + 6], num_samples=3,
+                                        generator=generator).mean(1) for i in range(0, len(rendered), 6)])
+    metrics = Metrics(torch.device("cpu"))
+    before = [metrics(rendered[i:i + 1], target[i:i + 1]) for i in range(len(rendered))]
+    after = [metrics(refined[i:i + 1], target[i:i + 1]) for i in range(len(rendered))]
+    mean = lambda rows, key: float(np.mean([r[key] for r in rows]))  # noqa: E731
+    print(f"embedded refiner on {len(rendered)} unseen views of the sample scene: PSNR {mean(before, 'psnr'):.2f} -> "
+          f"{mean(after, 'psnr'):.2f} dB, LPIPS {mean(before, 'lpips'):.4f} -> {mean(after, 'lpips'):.4f}")
+    assert mean(after, "psnr") >= mean(before, "psnr") + EMBEDDED_MARGIN_DB
+    assert mean(after, "lpips") < mean(before, "lpips")
 
 
 def _free_port() -> int:

@@ -249,17 +249,19 @@ def test_without_shipped_weights_no_path_builds_a_tiny_random_refiner_with_a_war
     assert list(refiner.structure_unet.config.block_out_channels) == [32, 64]
 
 
-def test_the_shipped_default_loads_and_refines_one_image():
+def test_the_embedded_refiner_loads_refines_one_image_and_credits_its_taef2_weights():
     from dualdiff3d_ns.refiner.loading import EMBEDDED_WEIGHTS_DIR
 
     files = sorted(p.name for p in EMBEDDED_WEIGHTS_DIR.iterdir())
-    assert files == ["config.json", "model.safetensors"]
-    assert (EMBEDDED_WEIGHTS_DIR / "model.safetensors").stat().st_size <= 25 * 2**20
+    assert files == ["LICENSE-TAEF2", "config.json", "model.safetensors"]
+    notice = (EMBEDDED_WEIGHTS_DIR / "LICENSE-TAEF2").read_text()
+    assert "madebyollin/taesd" in notice and "MIT License" in notice
+    assert (EMBEDDED_WEIGHTS_DIR / "model.safetensors").stat().st_size < 20 * 2**20  # issue 23: under 20 MB
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no "random-weight" fallback warning
         refiner = load_refiner(None, device="cpu")
     assert refiner.config.mode == "dualdiff" and refiner.appearance_unet is not None
-    assert list(refiner.structure_unet.config.block_out_channels) == [32, 64, 64]  # the "small" layout
+    assert refiner.config.size == "taef2" and refiner.config.image_residual  # the identity before training
     # Trained, not a fresh build: the UNet's zero-initialised output conv has learned weights.
     assert refiner.structure_unet.conv_out.weight.abs().sum() > 0
     image = torch.rand(1, 3, 45, 61, generator=torch.Generator().manual_seed(0))

@@ -103,7 +103,8 @@ TINY_VAE_CONFIG: dict[str, Any] = {
     "sample_size": 32,
 }
 
-# The shipped default refiner (issue 6): SD-Turbo's block types at CPU-trainable widths, 1.49 M params per UNet.
+# The `small` layout (issue 6; the embedded refiner until 2026-12-21): SD-Turbo's block types at CPU-trainable widths,
+# 1.49 M params per UNet.
 # Three UNet levels (attention at the two finest, as SD's three of four), one layer per block; a 4x VAE keeps
 # the latent of a 160x120 view at 40x30 so SAA attends over enough tokens to copy reference detail.
 SMALL_UNET_CONFIG: dict[str, Any] = {
