@@ -120,7 +120,7 @@ class RefinerTrainConfig:
     """bf16 autocast on CUDA with fp32 master weights (no effect on CPU)."""
     final_dtype: Literal["float32", "float16"] = "float32"
     """Storage dtype of the weights written to final/ (checkpoints keep float32): float16 halves the file (the
-    embedded refiner's 11.5 MB instead of 23 MB); the load casts them back."""
+    embedded refiner's 11.7 MB instead of 23 MB); the load casts them back."""
     steps_per_save: int = 1000
     """Write a checkpoint every this many steps (and at the end)."""
     steps_per_log: int = 20
