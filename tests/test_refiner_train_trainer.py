@@ -133,9 +133,36 @@ def test_training_resumes_from_a_checkpoint_to_the_same_step_and_weights(triplet
         assert torch.equal(a[key], b[key]), key
 
 
+def test_a_cosine_schedule_decays_the_learning_rate_and_resumes_on_the_same_curve(triplet_dir, tmp_path):
+    settings = dict(max_steps=4, lr_schedule="cosine", lr_final_ratio=0.1, skip_lr_scale=10.0)
+    straight = RefinerTrainer(_config(triplet_dir, tmp_path / "straight", **settings))
+    seen = []
+    while straight.step < 4:
+        straight.train_step()
+        seen.append([group["lr"] for group in straight.optimizer.param_groups])
+    assert len(seen[0]) == 2  # the skip convs have their own group, scaled alike
+    torch.testing.assert_close(torch.tensor(seen[0]), torch.tensor([1e-3, 1e-2]))
+    torch.testing.assert_close(torch.tensor(seen[-1]), torch.tensor([1e-4, 1e-3]))
+    assert all(a[0] > b[0] for a, b in zip(seen, seen[1:]))  # it falls at every step
+
+    # Stopped after two steps and resumed with the same settings: the same curve, the same weights.
+    first = RefinerTrainer(_config(triplet_dir, tmp_path / "split", **settings))
+    first.train_step()
+    first.train_step()
+    first.save_checkpoint()
+    resumed = RefinerTrainer(_config(triplet_dir, tmp_path / "split", resume=Path("latest"), **settings))
+    assert resumed.step == 2
+    resumed.train()
+    a, b = straight.refiner.state_dict(), resumed.refiner.state_dict()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
 def test_bad_settings_give_one_clear_error(triplet_dir, tmp_path, capsys):
     with pytest.raises(TrainConfigError, match="batch_size"):
         _config(triplet_dir, tmp_path, batch_size=0)
+    with pytest.raises(TrainConfigError, match="lr_final_ratio"):
+        _config(triplet_dir, tmp_path, lr_final_ratio=1.5)
     with pytest.raises(TrainConfigError, match="not a checkpoint folder"):
         RefinerTrainer(_config(triplet_dir, tmp_path / "r", resume=tmp_path))
     assert main(["--triplets", str(tmp_path / "missing"), "--output-dir", str(tmp_path / "o")]) == 2

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -90,6 +91,11 @@ class RefinerTrainConfig:
     """Learning-rate multiplier of the decoder's skip convs. They start at zero and Adam moves a weight by about lr
     per step, so at a fine-tuning lr they stay near zero for thousands of steps (Difix trains 10k); from scratch,
     with few steps, a larger rate lets the render's detail reach the decoder."""
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """Learning rate over the steps: "constant" (the paper's), or "cosine" from lr down to lr · lr_final_ratio at
+    max_steps (a function of the step alone, so a resumed run follows the same curve)."""
+    lr_final_ratio: float = 0.1
+    """"cosine": the learning rate at max_steps as a fraction of lr (and of the skip convs' lr)."""
     weight_decay: float = 0.0
     """Decoupled weight decay of AdamW (paper: plain Adam = 0; Difix: 1e-2)."""
     betas: List[float] = field(default_factory=lambda: [0.9, 0.999])
@@ -143,6 +149,8 @@ class RefinerTrainConfig:
         if self.size == "taef2" and self.init_weights is None and self.resume is None and self.autoencoder_weights is None:
             raise TrainConfigError("RefinerTrainConfig.size=taef2 from scratch needs autoencoder_weights: a folder with "
                                    "taef2_encoder.pth and taef2_decoder.pth")
+        if not 0.0 <= self.lr_final_ratio <= 1.0:
+            raise TrainConfigError(f"RefinerTrainConfig.lr_final_ratio must be in [0, 1], got {self.lr_final_ratio}")
         if self.lr <= 0 or self.skip_lr_scale <= 0:
             raise TrainConfigError(f"RefinerTrainConfig.lr and skip_lr_scale must be > 0, got {self.lr}, "
                                    f"{self.skip_lr_scale}")
@@ -249,6 +257,7 @@ class RefinerTrainer:
         groups = [{"params": others}] + ([{"params": skips, "lr": config.lr * config.skip_lr_scale}] if skips else [])
         self.optimizer = torch.optim.AdamW(groups, lr=config.lr, betas=tuple(config.betas),
                                            weight_decay=config.weight_decay)
+        self.base_lrs = [group["lr"] for group in self.optimizer.param_groups]
         if resume is not None:
             self._load_state(resume)
         self.loss = RefinerLoss(config.loss).to(self.device)
@@ -359,6 +368,14 @@ class RefinerTrainer:
         enabled = self.config.mixed_precision and self.device.type == "cuda"
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=enabled)
 
+    def lr_factor(self, step: int) -> float:
+        """The learning rate of optimizer step `step` (0-based) as a fraction of the configured one."""
+        cfg = self.config
+        if cfg.lr_schedule == "constant" or cfg.max_steps <= 1:
+            return 1.0
+        progress = min(step / (cfg.max_steps - 1), 1.0)
+        return cfg.lr_final_ratio + (1.0 - cfg.lr_final_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
     def train_step(self) -> Dict[str, float]:
         """One optimizer step on the global batch of `self.step`; returns the loss terms (this rank's)."""
         cfg = self.config
@@ -386,6 +403,8 @@ class RefinerTrainer:
             loss, terms = self.loss(refined, target, self.step, loss_gen)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        for group, base in zip(self.optimizer.param_groups, self.base_lrs):
+            group["lr"] = base * self.lr_factor(self.step)
         if cfg.grad_clip > 0:
             terms["grad_norm"] = torch.nn.utils.clip_grad_norm_(list(self.params.values()), cfg.grad_clip)
         self.optimizer.step()
