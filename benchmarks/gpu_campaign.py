@@ -137,7 +137,7 @@ def _harness(out: Path, scene: str, methods: List[str], iters: int, args: argpar
     cmd = [_py(), "-m", HARNESS, "--out", str(out), "--data-root", str(args.data_root),
            "--scene-names", scene, "--views", "3", "--methods", *methods, "--iters", str(iters),
            "--runs-dir", str(args.runs_dir / out.stem), "--deadline-minutes", "0",  # set when the step starts
-           "--refiner-weights", EMBEDDED]  # the device machine has no network, so no Difix copy
+           "--refiner-weights", str(args.refiner_weights)]
     if args.tiny:
         cmd += TINY_HARNESS
     return cmd + (["--dry-run"] if plan_only else [])
@@ -689,6 +689,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                    help="step f: NeRF-synthetic scenes (lego)")
     p.add_argument("--taef2-dir", type=Path, default=REPO / ".whl" / "taef2",
                    help="steps f, g: TAEF2 autoencoder files (taef2_encoder.pth, taef2_decoder.pth)")
+    p.add_argument("--refiner-weights", default=EMBEDDED,
+                   help="rro.refiner_weights of the harness steps' DualDiff3D runs (default: the embedded refiner; "
+                        "the device machine has no network, so no Difix download)")
     p.add_argument("--deadline-minutes", type=float, default=8.5, help="stop starting work after this long")
     p.add_argument("--latency-budget-s", type=int, default=330, help="time budget of step a (refiner_latency.py)")
     p.add_argument("--only", nargs="+", default=None, help="run only these steps (a s b c d e f g p), in this order")

@@ -125,6 +125,17 @@ def run_cli(cmd: List[str], cwd: Path, timeout: float = HANG_S) -> subprocess.Co
 
 
 @pytest.fixture(scope="session")
+def loop_refiner(tmp_path_factory) -> Path:
+    """Refiner weights (a folder for rro.refiner_weights) for the tests that run the RRO loop end to end: they test
+    the loop's mechanics, not refinement, so they use refiner/testing.py's fast tiny stand-in rather than the
+    embedded refiner (whose TAEF2 decoding made them about 1.5x slower)."""
+    from dualdiff3d_ns.refiner import save_refiner
+    from dualdiff3d_ns.refiner.testing import loop_test_refiner
+
+    return save_refiner(loop_test_refiner(), tmp_path_factory.mktemp("loop-refiner") / "tiny")
+
+
+@pytest.fixture(scope="session")
 def sample_scene(tmp_path_factory) -> Path:
     """The embedded sample scene (24 views, 160x120), written once per test session by its console script."""
     scene = tmp_path_factory.mktemp("sample-scene") / "sample"

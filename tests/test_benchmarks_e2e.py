@@ -17,15 +17,18 @@ import pytest
 from PIL import Image
 
 from dualdiff3d_ns.jobs.benchmarks import schema
-from tests.conftest import HANG_S
+from tests.conftest import HANG_S, constant_image_psnr
 
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ITERS = 40  # 20 plain, then one refinement round (validation every 10)
+TRAINED_MARGIN_DB = 2.0
+"""What each 40-iteration run must gain on the test views over the training views' mean colour (measured
+2026-12-22 on the 80x60 sample scene: 15.21 -> 21.00 dB, both rows)."""
 # The sample scene at 80x60: full resolution with the torch rasterizer, densification early, few Gaussians.
-TINY = ["--refiner-weights", "embedded", "--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
+TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
         "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
         "--set", "pipeline.model.warmup_length=5", "--set", "pipeline.model.refine_every=5",
         "--set", "pipeline.model.sh_degree_interval=10"]
@@ -38,13 +41,14 @@ def run(cmd, timeout=HANG_S):
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory, lpips_weights_dir):
+def bench(tmp_path_factory, loop_refiner, lpips_weights_dir):
     root = tmp_path_factory.mktemp("bench")
     run([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
          "--num-views", "16"], timeout=HANG_S)
     cmd = [sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
            "--views", "4", "--methods", "dualdiff3d-plain", "dualdiff3d", "--iters", str(ITERS), "--refine-every", "20",
-           "--validate-every", "10", *TINY, "--runs-dir", str(root / "runs"), "--out", str(root / "out" / "results.jsonl"),
+           "--validate-every", "10", *TINY, "--refiner-weights", str(loop_refiner), "--runs-dir", str(root / "runs"),
+           "--out", str(root / "out" / "results.jsonl"),
            "--bundle", str(root / "out" / "bundle.tar")]
     first = run(cmd)
     return {"root": root, "cmd": cmd, "stdout": first.stdout, "results": root / "out" / "results.jsonl"}
@@ -56,7 +60,11 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
     plain, full = records
     for r in records:
         assert r["scene"] == "sample" and r["views"] == 4 and r["seed"] == 0 and r["iterations"] == ITERS
-        assert all(math.isfinite(r["metrics"][k]) for k in ("psnr", "ssim", "lpips")) and r["metrics"]["psnr"] > 5
+        assert all(math.isfinite(r["metrics"][k]) for k in ("psnr", "ssim", "lpips"))
+        images = sorted((Path(r["data"]) / "images").iterdir())  # llff-data's views, in file order
+        baseline = constant_image_psnr(*([images[i] for i in r["split"][part]] for part in ("train", "test")))
+        print(f"{r['method']}: the training views' mean colour {baseline:.2f} dB -> {r['metrics']['psnr']:.2f} dB")
+        assert r["metrics"]["psnr"] >= baseline + TRAINED_MARGIN_DB
         assert r["card"] == "cpu" and r["peak_gpu_mb"] is None and r["wall_s"] > 0 and r["segments"] == 1
         assert r["git_commit"] == "unknown" or len(r["git_commit"]) == 40
         assert len(r["split"]["train"]) == 4 and not set(r["split"]["train"]) & set(r["split"]["test"])

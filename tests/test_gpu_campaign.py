@@ -28,18 +28,20 @@ TRAINED_MARGIN_DB = 2.0
 (measured: 18.63 dB against 15.21 dB)."""
 
 
-def campaign(root: Path, out: str, taef2: Path) -> subprocess.CompletedProcess:
+def campaign(root: Path, out: str, taef2: Path, refiner: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "benchmarks/gpu_campaign.py", "--tiny", "--data-root", str(root / "scenes"),
+           "--refiner-weights", str(refiner),
            "--out", str(root / out), "--state-dir", str(root / "state"), "--work-dir", str(root / f"work-{out}"),
            "--runs-dir", str(root / "runs"), "--taef2-dir", str(taef2), "--deadline-minutes", str(HANG_S / 60)]
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=HANG_S + 600)
 
 
-def test_tiny_campaign_runs_every_step_packs_it_and_skips_it_once_committed(tmp_path, lpips_weights_dir):
+def test_tiny_campaign_runs_every_step_packs_it_and_skips_it_once_committed(tmp_path, loop_refiner,
+                                                                           lpips_weights_dir):
     subprocess.run([str(BIN / "dualdiff3d-sample"), str(tmp_path / "scenes" / "sample"), "--width", "80", "--height",
                     "60", "--num-views", "16"], check=True, capture_output=True, timeout=HANG_S)
     taef2 = lpips_weights_dir / "taef2"
-    first = campaign(tmp_path, "out1", taef2)
+    first = campaign(tmp_path, "out1", taef2, loop_refiner)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-3000:]
     status = json.loads((tmp_path / "out1" / "campaign.json").read_text())["steps"]
     assert {k: v["status"] for k, v in status.items()} == {s: "done" for s in "asbcdefgp"}
@@ -83,7 +85,7 @@ def test_tiny_campaign_runs_every_step_packs_it_and_skips_it_once_committed(tmp_
     assert gc.unpack(tmp_path / "out1", tmp_path / "state") == sorted("asbcdefgp")
     assert (tmp_path / "state" / "d" / "DONE").is_file() and (tmp_path / "state" / "g" / "eval_fern.md").is_file()
     assert not list((tmp_path / "state").rglob("*.log"))  # the logs stay in the tars
-    second = campaign(tmp_path, "out2", taef2)
+    second = campaign(tmp_path, "out2", taef2, loop_refiner)
     assert second.returncode == 0, second.stdout[-3000:]
     status = json.loads((tmp_path / "out2" / "campaign.json").read_text())["steps"]
     assert all(v["status"] == "done earlier (committed)" for v in status.values())

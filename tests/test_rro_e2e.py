@@ -13,13 +13,12 @@ import torch
 import yaml
 
 from dualdiff3d_ns.checkpoints import checkpoint_file_name
-from tests.conftest import BIN, SAMPLE_SCENE_DATA, run_cli as run
+from tests.conftest import BIN, SAMPLE_SCENE_DATA, constant_image_psnr, run_cli as run
 
 pytestmark = pytest.mark.slow
 
 ITERS, MID = 100, 50  # rounds at 40, 60, 80; a checkpoint at 50, inside round 0's validation window
 FLAGS = [
-    "--pipeline.datamanager.rro.refiner-weights", "embedded",  # the package's refiner (the default, Difix, is not here)
     "--vis", "tensorboard", "--logging.steps-per-log", "1",
     "--steps-per-eval-image", "1000", "--steps-per-eval-all-images", "100000",
     "--save-only-latest-checkpoint", "False",
@@ -32,20 +31,23 @@ FLAGS = [
     "--pipeline.datamanager.rro.refine-start", "40", "--pipeline.datamanager.rro.refine-every", "20",
     "--pipeline.datamanager.rro.validate-every", "5", "--pipeline.datamanager.rro.psf.num-candidates", "3",
     "--pipeline.datamanager.rro.num-refine-samples", "2",
-    # No refiner weights given: the shipped small refiner, which does not beat the renders it refines (docs/refiner.md);
-    # CDW distrusts such views, so the filters are loosened here to let views into the pool and exercise the
-    # confidence-weighted loss.
+    # The refiner is conftest's fast tiny stand-in, which refines nothing: the filters are loosened so that its
+    # views enter the pool and exercise the confidence-weighted loss.
     "--pipeline.datamanager.rro.cdw.pixel-threshold", "0.1",
     "--pipeline.datamanager.rro.cdw.min-mean-confidence", "0.1",
     "--pipeline.datamanager.rro.cdw.min-kept-fraction", "0.1",
 ]
 DATA = SAMPLE_SCENE_DATA
+TRAINED_MARGIN_DB = 3.0
+"""What the 100-iteration run must gain on the test views over the training views' mean colour (a model that learned
+only the average colour), as ns-eval reports it (measured 2026-12-22: 15.15 -> 28.50 dB)."""
 
 
-def ns_train(workdir: Path, data: Path, timestamp: str, iters: int, extra: List[str]) -> Path:
+def ns_train(workdir: Path, data: Path, refiner: Path, timestamp: str, iters: int, extra: List[str]) -> Path:
     cmd = [str(BIN / "ns-train"), "dualdiff3d", "--data", str(data), "--output-dir", str(workdir / "outputs"),
            "--experiment-name", "rro", "--timestamp", timestamp, "--max-num-iterations", str(iters),
-           "--steps-per-save", str(MID), *FLAGS, *extra, *DATA]
+           "--steps-per-save", str(MID), "--pipeline.datamanager.rro.refiner-weights", str(refiner), *FLAGS, *extra,
+           *DATA]
     run(cmd, cwd=workdir)  # conftest.HANG_S: a limit that catches a hang, not a slow machine
     return workdir / "outputs" / "rro" / "dualdiff3d" / timestamp
 
@@ -60,8 +62,8 @@ def workdir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def trained(workdir, sample_scene, lpips_weights_dir) -> Path:
-    return ns_train(workdir, sample_scene, "full", ITERS, [])
+def trained(workdir, sample_scene, loop_refiner, lpips_weights_dir) -> Path:
+    return ns_train(workdir, sample_scene, loop_refiner, "full", ITERS, [])
 
 
 def test_training_runs_refinement_rounds_and_logs_every_decision(trained):
@@ -108,18 +110,19 @@ def test_tensorboard_shows_rounds_images_and_the_pseudo_view_loss(trained):
         assert f"RRO/view_0/{name}" in images
 
 
-def test_checkpoints_hold_the_pool_and_rro_state_but_not_the_refiner(trained):
+def test_checkpoints_hold_the_pool_and_rro_state_but_not_the_refiner(trained, loop_refiner):
     state = checkpoint(trained, MID)["pipeline"]
     extra = state["datamanager._extra_state"]
     pool, loop = extra["pool"], extra["loop"]
     assert loop["rounds_done"] == [0] and len(pool["images"]) == len(pool["confidence_masks"]) == pool["rounds"].numel()
     assert loop["rollback_state"]["round"] == 0 and loop["rollback_state"]["step"] == 40
-    assert loop["refiner"] == {"weights": "embedded", "mode": "dualdiff"}  # referenced by name
+    assert loop["refiner"] == {"weights": str(loop_refiner), "mode": "dualdiff"}  # referenced by where it lives
     assert all(k.startswith("_model.") or k.startswith("datamanager.") for k in state)
     assert not any("unet" in k or "vae" in k or "refiner" in k for k in state)
 
 
-def test_resume_from_a_mid_rro_checkpoint_restores_the_pool_and_continues_rounds(workdir, sample_scene, trained):
+def test_resume_from_a_mid_rro_checkpoint_restores_the_pool_and_continues_rounds(workdir, sample_scene, trained,
+                                                                                 loop_refiner):
     from nerfstudio.engine.trainer import TrainerConfig
 
     saved = checkpoint(trained, MID)["pipeline"]["datamanager._extra_state"]
@@ -146,20 +149,25 @@ def test_resume_from_a_mid_rro_checkpoint_restores_the_pool_and_continues_rounds
     for name, param in model.gauss_params.items():
         assert optimizers.optimizers[name].param_groups[0]["params"][0] is param
 
-    resumed = ns_train(workdir, sample_scene, "resumed", ITERS - MID - 1,
+    resumed = ns_train(workdir, sample_scene, loop_refiner, "resumed", ITERS - MID - 1,
                        ["--load-dir", str(trained / "nerfstudio_models"), "--load-step", str(MID)])
     summary = json.loads((resumed / "rro_summary.json").read_text())
     assert [h["round"] for h in summary["history"]] == [0, 1, 2]  # round 0 from the checkpoint, 1 and 2 after
     assert [h["step"] for h in summary["history"]] == [40, 60, 80]
 
 
-def test_ns_eval_evaluates_the_refined_scene_and_the_summary_picture_shows_it(workdir, trained):
+def test_ns_eval_evaluates_the_refined_scene_and_the_summary_picture_shows_it(workdir, sample_scene, trained):
     out = workdir / "eval.json"
     renders = workdir / "renders"
     run([str(BIN / "ns-eval"), "--load-config", str(trained / "config.yml"), "--output-path", str(out),
          "--render-output-path", str(renders)], timeout=600, cwd=workdir)
     results = json.loads(out.read_text())["results"]
-    assert {"psnr", "ssim", "lpips"} <= results.keys() and results["psnr"] > 5.0
+    assert {"psnr", "ssim", "lpips"} <= results.keys()
+    split = json.loads((trained / "sparse_split.json").read_text())
+    images = sorted((sample_scene / "images").iterdir())
+    baseline = constant_image_psnr(*([images[i] for i in split[part]] for part in ("train", "test")))
+    print(f"rro e2e: the training views' mean colour {baseline:.2f} dB -> ns-eval {results['psnr']:.2f} dB")
+    assert results["psnr"] >= baseline + TRAINED_MARGIN_DB
     # The README demo's last step: one picture (test view gt | render; a pseudo-view I_low | I_refine | M).
     picture = workdir / "summary.png"
     printed = run([str(BIN / "dualdiff3d-summary"), str(trained), "--eval", str(out), "--renders", str(renders),

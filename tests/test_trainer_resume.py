@@ -33,16 +33,16 @@ FLAGS = ["--vis", "tensorboard", "--steps-per-save", str(SAVE_EVERY), "--steps-p
          # Rounds at 10, 30, 50 with validations (and rollbacks) every 5 steps; densification continues to 50.
          f"{RRO}.refine-start", "10", f"{RRO}.refine-every", "20", f"{RRO}.validate-every", "5",
          f"{RRO}.psf.num-candidates", "2",
-         # This early the default refiner's views keep 9-24% of their pixels: let CDW accept them so the pool fills.
+         # This early (a few dozen iterations) CDW keeps few pixels of any view: let it accept them so the pool fills.
          f"{RRO}.cdw.min-kept-fraction", "0.05", f"{RRO}.cdw.min-mean-confidence", "0.3"]
 DATA = SAMPLE_SCENE_DATA
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "DUALDIFF3D_DEBUG": ""}
 
 
-def _command(scene: Path, out: Path, iterations: int, *extra: str) -> list:
+def _command(scene: Path, out: Path, iterations: int, refiner: Path, *extra: str) -> list:
     return [str(BIN / "ns-train"), "dualdiff3d", "--data", str(scene), "--output-dir", str(out), "--timestamp", "run",
             "--machine.seed", "3", "--max-num-iterations", str(iterations),
-            "--pipeline.datamanager.rro.refiner-weights", "embedded", *extra, *FLAGS, *DATA]
+            "--pipeline.datamanager.rro.refiner-weights", str(refiner), *extra, *FLAGS, *DATA]
 
 
 def _run(cmd: list, cwd: Path) -> None:
@@ -87,18 +87,18 @@ def _stopped(cmd: list, cwd: Path, log: Path, ready: str, sig: signal.Signals) -
     return subprocess.CompletedProcess(cmd, proc.returncode, log.read_text(errors="replace"), stderr)
 
 
-def test_a_run_stopped_then_killed_in_the_rro_phase_resumes_to_the_uninterrupted_result(sample_scene,
+def test_a_run_stopped_then_killed_in_the_rro_phase_resumes_to_the_uninterrupted_result(sample_scene, loop_refiner,
                                                                                          lpips_weights_dir, tmp_path):
     whole = tmp_path / "whole"
-    _run(_command(sample_scene, whole, ITERATIONS), tmp_path)
+    _run(_command(sample_scene, whole, ITERATIONS, loop_refiner), tmp_path)
     expected = _final(whole)
 
     stopped = tmp_path / "stopped"
     ckpt_dir = stopped / "sample" / "dualdiff3d" / "run" / "nerfstudio_models"
     # SIGTERM in the first round (step 10): the iteration in progress finishes, the last finished one is saved, and
     # the run ends with exit status 2 and one line naming the checkpoint.
-    proc = _stopped(_command(sample_scene, stopped, ITERATIONS), tmp_path, tmp_path / "stopped.log", "round 0 view 0:",
-                    signal.SIGTERM)
+    proc = _stopped(_command(sample_scene, stopped, ITERATIONS, loop_refiner), tmp_path, tmp_path / "stopped.log",
+                    "round 0 view 0:", signal.SIGTERM)
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     match = re.match(r"ns-train: error: SIGTERM at step (\d+): saved (\S+step-(\d+)\.ckpt); resume", lines[-1])
@@ -112,14 +112,14 @@ def test_a_run_stopped_then_killed_in_the_rro_phase_resumes_to_the_uninterrupted
     # Resumed from the SIGTERM checkpoint (nerfstudio trains --max-num-iterations MORE steps after the loaded one),
     # then killed in its third round (step 50), as soon as that round's first pseudo-view decision is logged: no
     # handler, no final checkpoint, only what was on disk survives.
-    proc = _stopped(_command(sample_scene, stopped, ITERATIONS - (saved + 1), "--load-dir", str(ckpt_dir)), tmp_path,
-                    tmp_path / "killed.log", "round 2 view 0:", signal.SIGKILL)
+    resume = _command(sample_scene, stopped, ITERATIONS - (saved + 1), loop_refiner, "--load-dir", str(ckpt_dir))
+    proc = _stopped(resume, tmp_path, tmp_path / "killed.log", "round 2 view 0:", signal.SIGKILL)
     loaded = f"Done loading Nerfstudio checkpoint from {path}"  # (from scratch, steps 0-45 would match too)
     assert "".join(loaded.split()) in "".join(proc.stdout.split()), proc.stdout[-3000:]  # rich wraps long lines
     last = 3 * SAVE_EVERY
     assert sorted(p.name for p in ckpt_dir.glob("step-*.ckpt")) == [checkpoint_file_name(last)]
     assert not list(ckpt_dir.glob(".*partial"))
-    _run(_command(sample_scene, stopped, ITERATIONS - (last + 1), "--load-dir", str(ckpt_dir)), tmp_path)
+    _run(_command(sample_scene, stopped, ITERATIONS - (last + 1), loop_refiner, "--load-dir", str(ckpt_dir)), tmp_path)
     resumed = _final(stopped)
 
     loop = expected["pipeline"]["datamanager._extra_state"]["loop"]
@@ -141,7 +141,7 @@ def test_a_round_skipped_for_a_non_finite_refinement_is_checkpointed_and_trainin
             p.fill_(float("nan"))  # loads fine (the set-up check passes), refines to NaN
     weights = save_refiner(refiner, tmp_path / "nan-refiner")
     out = tmp_path / "out"
-    cmd = _command(sample_scene, out, 25, f"{RRO}.refiner-weights", str(weights), "--steps-per-save", "100000",
+    cmd = _command(sample_scene, out, 25, weights, "--steps-per-save", "100000",
                    "--save-only-latest-checkpoint", "False")
     proc = subprocess.run(cmd, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=HANG_S)
     text = proc.stdout + proc.stderr

@@ -26,6 +26,20 @@ def tiny_refiner(seed: int = 0, perturb: bool = True, **overrides) -> DualDiffRe
     return refiner
 
 
+def loop_test_refiner(seed: int = 0) -> DualDiffRefiner:
+    """A fast stand-in for a real refiner in CPU runs of the RRO loop (tests, dry runs): the tiny layout, its step
+    skip-connected and image-residual with UNet outputs scaled by 0.1 (so it changes its input a little and its K
+    samples differ), refining at 64x80 (`process_size`). On the 160x120 sample scene it refines 2 views x 3 samples in
+    about 0.2 s on one CPU thread, against about 2 s for the embedded refiner, and returns the input within about
+    28 dB: CDW accepts such views, so the pool fills. It refines nothing; it exercises the loop's mechanics."""
+    refiner = tiny_refiner(seed, perturb=True, latent_skip=True, image_residual=True, process_size=[64, 80])
+    with torch.no_grad():
+        for unet in (refiner.structure_unet, refiner.appearance_unet):
+            unet.conv_out.weight.mul_(0.1)
+            unet.conv_out.bias.mul_(0.1)
+    return refiner
+
+
 def perturb_skips_and_lora(refiner: DualDiffRefiner, seed: int = 0, std: float = 0.05) -> None:
     """Give the zero-initialised skip convs and LoRA-B weights random values (as after training)."""
     generator = torch.Generator().manual_seed(seed + 1)
