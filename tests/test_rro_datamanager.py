@@ -87,6 +87,30 @@ def test_pseudo_views_reach_the_model_as_confidence_weighted_batches():
     assert all(b["image"].shape[:2] == (378, 504) for b in real)
 
 
+def test_alongside_mixing_trains_every_real_view_and_serves_the_pseudo_views_beside_them():
+    """rro.mixing "alongside": next_train gives the plain run's real views at every step, and next_pseudo_view the
+    pool views at the iterations where "replace" would have put them instead."""
+    h, w = 20, 30
+    managers = {}
+    for mixing in ("replace", "alongside", "plain"):
+        dm = _datamanager(real_view_ratio=0.5, mixing="replace" if mixing == "plain" else mixing)
+        if mixing != "plain":
+            dm.pool.add(torch.eye(4)[:3], torch.tensor([25.0, 25.0, w / 2, h / 2]), torch.rand(h, w, 3),
+                        torch.full((h, w), 0.7), 0)
+            dm.rro_loop.pseudo_active = True
+        managers[mixing] = dm
+    steps = range(8)
+    replaced = [("confidence_mask" in managers["replace"].next_train(s)[1]) for s in steps]
+    alongside = [managers["alongside"].next_train(s) for s in steps]
+    plain = [managers["plain"].next_train(s) for s in steps]
+    assert [c.metadata["cam_idx"] for c, _ in alongside] == [c.metadata["cam_idx"] for c, _ in plain]
+    assert not any("confidence_mask" in b for _, b in alongside)
+    beside = [managers["alongside"].next_pseudo_view(s) for s in steps]
+    assert [b is not None for b in beside] == replaced and sum(replaced) == 4
+    assert all(b[1]["confidence_mask"].shape == (h, w, 1) for b in beside if b is not None)
+    assert all(managers[m].next_pseudo_view(s) is None for m in ("replace", "plain") for s in steps)
+
+
 def test_the_pool_and_loop_state_ride_in_the_state_dict_and_load_weights_only(tmp_path):
     dm = _datamanager()
     for r in range(2):

@@ -1,6 +1,7 @@
 """The RRO loop's parts one by one: the mixing schedule is a pure function of (seed, step, pool size), the telemetry
 sink writes strict JSON, and the dualdiff3d method (also from a config.yml written before the RRO pipeline existed)
-builds the RRO pipeline, which does the model-and-optimizer surgery."""
+builds the RRO pipeline, which does the model-and-optimizer surgery and adds an "alongside" pseudo-view's loss to its
+iteration's real view."""
 
 from __future__ import annotations
 
@@ -43,6 +44,49 @@ def test_dualdiff3d_builds_the_rro_pipeline_also_from_an_old_config():
     old = VanillaPipelineConfig(datamanager=config.pipeline.datamanager, model=config.pipeline.model)
     upgraded = RROPipelineConfig.of(old)
     assert upgraded._target is RROPipeline and upgraded.datamanager is old.datamanager and upgraded.model is old.model
+
+
+class _RenderingModel(torch.nn.Module):
+    """Renders a camera (a number here) and keeps the rasterization info of its last render, as the 3DGS model does."""
+
+    def __init__(self):
+        super().__init__()
+        self.renders = []
+
+    def forward(self, camera):
+        self.renders.append(camera)
+        self.info = {"camera": camera}
+        return {"rgb": torch.tensor(float(camera))}
+
+    def get_metrics_dict(self, outputs, batch):
+        return {}
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None):
+        return {"pseudo_l1": outputs["rgb"]} if "confidence_mask" in batch else {"main_loss": outputs["rgb"]}
+
+
+class _Datamanager:
+    """Real view 1 at every step; pseudo-view 7 beside it at odd steps (rro.mixing "alongside")."""
+
+    rro_loop = object()
+
+    def next_train(self, step):
+        return 1, {"image": None}
+
+    def next_pseudo_view(self, step):
+        return (7, {"confidence_mask": None}) if step % 2 else None
+
+
+def test_an_alongside_pseudo_view_adds_its_loss_to_the_real_views_and_leaves_densification_the_real_views():
+    pipeline = RROPipeline.__new__(RROPipeline)
+    torch.nn.Module.__init__(pipeline)
+    pipeline.datamanager, pipeline._model, pipeline.world_size = _Datamanager(), _RenderingModel(), 1
+    _, plain_step, _ = pipeline.get_train_loss_dict(0)
+    assert plain_step == {"main_loss": torch.tensor(1.0)} and pipeline.model.renders == [1]
+    _, both, _ = pipeline.get_train_loss_dict(1)
+    assert both == {"main_loss": torch.tensor(1.0), "pseudo_l1": torch.tensor(7.0)}
+    assert pipeline.model.renders == [1, 1, 7]
+    assert pipeline.model.info == {"camera": 1}  # what the strategy's post-backward step reads: the real view's
 
 
 class _Model:

@@ -153,10 +153,24 @@ class RRODatamanager(FullImageDatamanager):
 
     # ------------------------------------------------------------------ training
     def next_train(self, step: int) -> Tuple[Cameras, Dict]:
-        """A real view, or a pseudo-view of the pool at the real-view ratio (see RROLoop.pseudo_view_index)."""
+        """A real view, or (rro.mixing "replace") a pseudo-view of the pool at the real-view ratio (see
+        RROLoop.pseudo_view_index)."""
+        if self.config.rro.mixing != "replace":
+            return super().next_train(step)
         index = self.rro_loop.pseudo_view_index(step) if self.rro_loop is not None else None
         if index is None:
             return super().next_train(step)
+        return self._pseudo_view(index)
+
+    def next_pseudo_view(self, step: int) -> Optional[Tuple[Cameras, Dict]]:
+        """rro.mixing "alongside": the pseudo-view that iteration `step` trains beside its real view, or None."""
+        if self.config.rro.mixing != "alongside" or self.rro_loop is None:
+            return None
+        index = self.rro_loop.pseudo_view_index(step)
+        return None if index is None else self._pseudo_view(index)
+
+    def _pseudo_view(self, index: int) -> Tuple[Cameras, Dict]:
+        """Pool view `index` as a training camera and batch (the batch's confidence_mask selects L_refine)."""
         view = self.pool.get(index, device=self.device)
         h, w = view["image"].shape[:2]
         camera = make_cameras(view["camera_to_world"][None].cpu(), view["intrinsics"][None].cpu(), torch.tensor([[w, h]]))

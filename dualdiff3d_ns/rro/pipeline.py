@@ -106,6 +106,19 @@ class RROPipeline(VanillaPipeline):
         return [TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], rro_before_iteration),
                 TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN], rro_after_train)]
 
+    def get_train_loss_dict(self, step: int):
+        """VanillaPipeline's, plus (rro.mixing "alongside") the L_refine of the pseudo-view this iteration trains
+        beside its real view. The model's rasterization info (densification's statistics) stays the real view's."""
+        model_outputs, loss_dict, metrics_dict = super().get_train_loss_dict(step)
+        pseudo = self.datamanager.next_pseudo_view(step) if self.rro_loop is not None else None
+        if pseudo is not None:
+            camera, batch = pseudo
+            info = self.model.info
+            outputs = self._model(camera)
+            self.model.info = info
+            loss_dict.update(self.model.get_loss_dict(outputs, batch))
+        return model_outputs, loss_dict, metrics_dict
+
     def finish_training(self, step: int) -> None:
         """The loop's final guard (RROConfig.final_guard); the trainer calls it before its final checkpoint."""
         loop = self.rro_loop
