@@ -118,14 +118,16 @@ class RROConfig:
     real_view_ratio: float = 0.6
     """Share of real views while the pool is in use. nerfstudio trains one image per iteration, so a "batch" is a
     block of d consecutive iterations (ratio = 1 - p/d, d = 5 for 0.6) holding exactly ratio·d real views, the p
-    pseudo-views at seeded positions. Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
+    pseudo-views at seeded positions (with rro.mixing "alongside": d real views, and p pseudo-views beside them).
+    Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
     mixing: Literal["replace", "alongside"] = "replace"
     """How pseudo-views join training. "replace": a pseudo-view takes the iteration (one image per iteration, as
     nerfstudio trains; real_view_ratio of the iterations train real views). "alongside": every iteration trains its
     real view, exactly as the plain run would, and the 1 − real_view_ratio of iterations the schedule picks also
     train a pseudo-view, the two losses summed (a second render on those iterations): the paper's "each training
-    batch always includes a certain ratio of original training views alongside novel views". The real views' loss
-    alone feeds densification's statistics either way."""
+    batch always includes a certain ratio of original training views alongside novel views"; there the real view's
+    render alone feeds densification's statistics (with "replace" a pseudo-view's iteration feeds them, as any
+    iteration's render does)."""
     pseudo_view_loss_weight: float = 1.0
     """Weight of L_refine of a pseudo-view relative to the real-view loss (not in the paper: equal weight)."""
     lpips_weight: float = 0.1

@@ -3,7 +3,8 @@ pool, the RRO loop's views and the pool's and the loop's place in checkpoints.
 
 * ``next_train`` returns a real training view or, at the configured real-view ratio, a pseudo-view of the pool as
   (camera, {"image": I_refine, "confidence_mask": M, "loss_weight", "lpips_weight"}); the model's loss sees the
-  ``confidence_mask`` key and applies L_refine.
+  ``confidence_mask`` key and applies L_refine. With rro.mixing "alongside" ``next_train`` always returns the real
+  view and ``next_pseudo_view`` the pseudo-view that the RRO pipeline trains beside it.
 * it builds the RRO loop (``rro_loop``) with the views it validates and refines on; the RRO pipeline
   (rro/pipeline.py) drives it from its training callbacks and does the model-and-optimizer surgery, so no
   nerfstudio trainer code is forked and the datamanager never sees the optimizers.

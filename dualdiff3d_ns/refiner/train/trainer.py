@@ -92,10 +92,11 @@ class RefinerTrainConfig:
     per step, so at a fine-tuning lr they stay near zero for thousands of steps (Difix trains 10k); from scratch,
     with few steps, a larger rate lets the render's detail reach the decoder."""
     lr_schedule: Literal["constant", "cosine"] = "constant"
-    """Learning rate over the steps: "constant" (the paper's), or "cosine" from lr down to lr · lr_final_ratio at
-    max_steps (a function of the step alone, so a resumed run follows the same curve)."""
+    """Learning rate over the steps: "constant" (the paper's), or "cosine" from lr at the first step down to
+    lr · lr_final_ratio at the last (a function of the step and max_steps: a run resumed with the same max_steps
+    follows the same curve; a larger max_steps stretches it)."""
     lr_final_ratio: float = 0.1
-    """"cosine": the learning rate at max_steps as a fraction of lr (and of the skip convs' lr)."""
+    """"cosine": the learning rate of the last step as a fraction of lr (and of the skip convs' lr)."""
     weight_decay: float = 0.0
     """Decoupled weight decay of AdamW (paper: plain Adam = 0; Difix: 1e-2)."""
     betas: List[float] = field(default_factory=lambda: [0.9, 0.999])
