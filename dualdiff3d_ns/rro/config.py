@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, make_dataclass
 from pathlib import Path
-from typing import Annotated, Any, Dict, Literal, Optional, get_type_hints
+from typing import Annotated, Any, Dict, Literal, Optional, get_args, get_type_hints
 
 from typing_extensions import Doc
 
@@ -31,6 +31,7 @@ from dualdiff3d_ns.rro.errors import RROConfigError
 from dualdiff3d_ns.rro.psf import PSFConfig
 
 ValidationViews = Literal["auto", "held-out", "train", "leave-one-out"]
+Mixing = Literal["replace", "alongside"]
 
 
 @dataclass
@@ -120,7 +121,7 @@ class RROConfig:
     block of d consecutive iterations (ratio = 1 - p/d, d = 5 for 0.6) holding exactly ratio·d real views, the p
     pseudo-views at seeded positions (with rro.mixing "alongside": d real views, and p pseudo-views beside them).
     Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
-    mixing: Literal["replace", "alongside"] = "replace"
+    mixing: Mixing = "replace"
     """How pseudo-views join training. "replace": a pseudo-view takes the iteration (one image per iteration, as
     nerfstudio trains; real_view_ratio of the iterations train real views). "alongside": every iteration trains its
     real view, exactly as the plain run would, and the 1 − real_view_ratio of iterations the schedule picks also
@@ -182,7 +183,7 @@ class RROConfig:
                 raise RROConfigError(f"rro.{name} must be an integer >= {low}, got {value!r}")
         if self.refine_stop is not None and self.refine_stop < 0:
             raise RROConfigError(f"rro.refine_stop must be >= 0 or None, got {self.refine_stop}")
-        if self.mixing not in ("replace", "alongside"):
+        if self.mixing not in get_args(Mixing):
             raise RROConfigError(f"rro.mixing must be 'replace' or 'alongside', got {self.mixing!r}")
         if not 0.0 < self.real_view_ratio <= 1.0:
             raise RROConfigError(f"rro.real_view_ratio must be in (0, 1], got {self.real_view_ratio}")
@@ -194,7 +195,7 @@ class RROConfig:
             raise RROConfigError(f"rro.validation_lpips_db must be >= 0, got {self.validation_lpips_db}")
         if self.lpips_weight < 0 or self.pseudo_view_loss_weight < 0:
             raise RROConfigError("rro.lpips_weight and rro.pseudo_view_loss_weight must be >= 0")
-        if self.validation_views not in ("auto", "held-out", "train", "leave-one-out"):
+        if self.validation_views not in get_args(ValidationViews):
             raise RROConfigError(
                 f"rro.validation_views must be auto, held-out, train or leave-one-out, got {self.validation_views!r}"
             )
