@@ -240,13 +240,11 @@ def test_embedded_names_the_shipped_refiner(views):
                        _refined(load_refiner(None, device="cpu"), views))
 
 
-def test_without_shipped_weights_no_path_builds_a_tiny_random_refiner_with_a_warning(tmp_path, monkeypatch):
+def test_without_shipped_weights_the_embedded_refiner_is_refused_not_replaced_by_a_random_one(tmp_path, monkeypatch):
     monkeypatch.setattr("dualdiff3d_ns.refiner.loading.EMBEDDED_WEIGHTS_DIR", tmp_path / "none")
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        refiner = load_refiner(None, device="cpu")
-    assert any("TINY RANDOM-WEIGHT" in str(w.message) for w in caught)
-    assert list(refiner.structure_unet.config.block_out_channels) == [32, 64]
+    for path in (None, EMBEDDED):
+        with pytest.raises(RefinerWeightsNotFoundError, match="embedded refiner's weights are missing"):
+            load_refiner(path, device="cpu")
 
 
 def test_the_embedded_refiner_loads_refines_one_image_and_credits_its_taef2_weights():

@@ -550,8 +550,8 @@ def load_refiner(
     """Load a refiner from our checkpoint, a Difix folder / .pkl / hub id, or the embedded weights.
 
     `mode` and `overrides` replace DualDiffConfig fields. With path "embedded" or None the package's checkpoint
-    (EMBEDDED_WEIGHTS_DIR, the small DualDiff of docs/refiner.md) is loaded; if that folder is missing (e.g.
-    removed from an install), a tiny random-weight refiner is built with a warning.
+    (EMBEDDED_WEIGHTS_DIR, the small DualDiff of docs/refiner.md) is loaded; if that folder is missing (a broken
+    install) it raises RefinerWeightsNotFoundError rather than refine with a model that knows nothing.
     """
     if mode is not None:
         overrides["mode"] = mode
@@ -559,14 +559,9 @@ def load_refiner(
     if path is None or str(path) == EMBEDDED:
         if _is_our_checkpoint(EMBEDDED_WEIGHTS_DIR):
             return _load_ours(EMBEDDED_WEIGHTS_DIR, device, overrides)
-        warnings.warn(
-            f"no embedded DualDiff weights in {EMBEDDED_WEIGHTS_DIR}: building a TINY RANDOM-WEIGHT refiner "
-            "whose outputs are meaningless; pass a Difix folder (e.g. a local copy of nvidia/difix_ref) or one "
-            "of our checkpoints for real refinement",
-            stacklevel=2,
-        )
-        overrides.setdefault("size", "tiny")
-        return build_refiner(DualDiffConfig.from_dict(overrides, source="load_refiner arguments"), device=device)
+        raise RefinerWeightsNotFoundError(
+            f"the embedded refiner's weights are missing from this install ({EMBEDDED_WEIGHTS_DIR}): reinstall "
+            "dualdiff3d-ns, or name other weights with rro.refiner_weights")
     resolved = resolve_weights(path, local_files_only, "refiner weights")
     if resolved.is_file() and resolved.suffix in (".safetensors", ".json"):
         folder = next((f for f in (resolved.parent, resolved.parent.parent)

@@ -59,7 +59,7 @@ def read_rro_summary(run_dir: Path) -> Dict[str, Any]:
         # What the final guard compared and kept ({"kept": "final" | "best", "final_score", "best_score", ...}).
         "final_guard": summary.get("final_guard"),
         "refiner_mode": summary.get("refiner_mode"),
-        # None: the package's default weights (a tiny random-weight refiner until real DualDiff weights ship).
+        # None (runs of older versions, which did not record it): the default weights of their day.
         "refiner_weights": summary.get("refiner_weights") or "default",
     }
 
