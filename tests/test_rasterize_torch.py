@@ -327,3 +327,24 @@ def test_block_size_does_not_change_the_image():
     for bs in (4, 8):
         img, a, _ = render(*scene, W, H, torch_config=TorchRasterConfig(block_size=bs))
         assert (img - base).abs().max() < 1e-10 and (a - base_a).abs().max() < 1e-10
+
+
+def test_gradients_are_the_same_on_every_run_with_two_cpu_threads():
+    """The backward sums each Gaussian's contributions in a fixed order however many threads run it: with
+    advanced indexing (index_put_ with accumulate) two CPU threads summed them in a varying order, and identical
+    2-thread trainings of the sample scene ended up to 1 dB apart."""
+    scene = [t.float() for t in random_scene(3000, 160, 120, seed=3, scale=0.08)]
+    params = [t.clone().requires_grad_(True) for t in scene[:5]]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(4):
+            colors, alphas, _ = render(*params, *scene[5:], 160, 120)
+            weights = torch.linspace(0.5, 1.5, colors.numel()).reshape(colors.shape)
+            grads.append(torch.autograd.grad((colors * weights).sum() + alphas.sum(), params))
+    finally:
+        torch.set_num_threads(threads)
+    for other in grads[1:]:
+        for a, b in zip(grads[0], other):
+            assert torch.equal(a, b)
