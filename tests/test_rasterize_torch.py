@@ -332,7 +332,9 @@ def test_block_size_does_not_change_the_image():
 def test_gradients_are_the_same_on_every_run_with_two_cpu_threads():
     """The backward sums each Gaussian's contributions in a fixed order however many threads run it: with
     advanced indexing (index_put_ with accumulate) two CPU threads summed them in a varying order, and identical
-    2-thread trainings of the sample scene ended up to 1 dB apart."""
+    2-thread trainings of the sample scene ended up to 1 dB apart. float32 and thousands of Gaussians on purpose:
+    torch sums index_put_'s accumulation in parallel only for float32 and large gathers (float64 or a tiny scene
+    would pass on the old code too)."""
     scene = [t.float() for t in random_scene(3000, 160, 120, seed=3, scale=0.08)]
     params = [t.clone().requires_grad_(True) for t in scene[:5]]
     threads = torch.get_num_threads()
@@ -345,6 +347,7 @@ def test_gradients_are_the_same_on_every_run_with_two_cpu_threads():
             grads.append(torch.autograd.grad((colors * weights).sum() + alphas.sum(), params))
     finally:
         torch.set_num_threads(threads)
+    assert all(bool(g.abs().sum() > 0) for g in grads[0])
     for other in grads[1:]:
         for a, b in zip(grads[0], other):
             assert torch.equal(a, b)

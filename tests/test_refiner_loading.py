@@ -256,7 +256,7 @@ def test_the_embedded_refiner_loads_refines_one_image_and_credits_its_taef2_weig
     assert "madebyollin/taesd" in notice and "MIT License" in notice
     assert (EMBEDDED_WEIGHTS_DIR / "model.safetensors").stat().st_size < 20 * 2**20  # issue 23: under 20 MB
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # no "random-weight" fallback warning
+        warnings.simplefilter("error")  # the shipped refiner loads without any warning
         refiner = load_refiner(None, device="cpu")
     assert refiner.config.mode == "dualdiff" and refiner.appearance_unet is not None
     assert refiner.config.size == "taef2" and refiner.config.image_residual  # the identity before training

@@ -540,10 +540,14 @@ def rasterize_torch(
         idx = (binning.block_starts[sel, None] + ar[None, :]).clamp_max(binning.flat_ids.numel() - 1)
         valid = ar[None, :] < binning.block_counts[sel, None]
         gid = torch.where(valid, binning.flat_ids[idx], pad_id)  # [B, L]
-        # index_select, not table[gid]: its backward is index_add_, which sums in a fixed order on any number of
-        # CPU threads; advanced indexing's backward (index_put_ with accumulate) does not, and made 2-thread CPU
-        # training differ from run to run (3-view sample scene, plain: 31.3-32.3 dB over four identical runs).
-        g = table.index_select(0, gid.reshape(-1)).reshape(*gid.shape, table.shape[1])  # [B, L, 7 + D]
+        # On the CPU index_select, not table[gid]: its backward (index_add_) sums in a fixed order on any number of
+        # threads, advanced indexing's (index_put_ with accumulate) does not for float32, and made 2-thread CPU
+        # training differ from run to run (3-view sample scene, plain: 31.3-32.3 dB over four identical runs). On
+        # CUDA it is the other way round (index_add_ uses atomics; index_put_'s backward sorts), so keep indexing.
+        if table.is_cuda:
+            g = table[gid]  # [B, L, 7 + D]
+        else:
+            g = table.index_select(0, gid.reshape(-1)).reshape(*gid.shape, table.shape[1])
         in_img = blocks % n_img_blocks
         centre_x = (in_img % binning.n_blocks_x).to(dtype) * block_size + 0.5 * block_size
         centre_y = (in_img // binning.n_blocks_x).to(dtype) * block_size + 0.5 * block_size

@@ -561,7 +561,7 @@ def load_refiner(
             return _load_ours(EMBEDDED_WEIGHTS_DIR, device, overrides)
         raise RefinerWeightsNotFoundError(
             f"the embedded refiner's weights are missing from this install ({EMBEDDED_WEIGHTS_DIR}): reinstall "
-            "dualdiff3d-ns, or name other weights with rro.refiner_weights")
+            "dualdiff3d-ns, or use other refiner weights")
     resolved = resolve_weights(path, local_files_only, "refiner weights")
     if resolved.is_file() and resolved.suffix in (".safetensors", ".json"):
         folder = next((f for f in (resolved.parent, resolved.parent.parent)
