@@ -14,6 +14,7 @@ import tarfile
 from pathlib import Path
 
 import pytest
+import torch
 from PIL import Image
 
 from dualdiff3d_ns.jobs.benchmarks import schema
@@ -67,6 +68,9 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
         assert r["metrics"]["psnr"] >= baseline + TRAINED_MARGIN_DB
         assert r["card"] == "cpu" and r["peak_gpu_mb"] is None and r["wall_s"] > 0 and r["segments"] == 1
         assert r["git_commit"] == "unknown" or len(r["git_commit"]) == 40
+        # What can move the figures between machines is named: the CPU's vector unit and the packages' versions.
+        assert r["cpu"].endswith(torch.backends.cpu.get_cpu_capability())
+        assert r["packages"]["torch"] == torch.__version__.split("+")[0] and r["packages"]["nerfstudio"] == "1.1.5"
         assert len(r["split"]["train"]) == 4 and not set(r["split"]["train"]) & set(r["split"]["test"])
     assert plain["split"] == full["split"]
     shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(schema.RRO + ".")}  # noqa: E731

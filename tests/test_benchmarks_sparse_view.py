@@ -8,12 +8,13 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import tyro
 
 from dualdiff3d_ns.config_fields import get_field, has_field
-from dualdiff3d_ns.jobs.benchmarks import plan, schema, sparse_view, supervise
+from dualdiff3d_ns.jobs.benchmarks import plan, records, schema, sparse_view, supervise
 from dualdiff3d_ns.jobs.benchmarks.records import git_commit
 from dualdiff3d_ns.jobs.benchmarks.scales import CPU_TABLE
 from dualdiff3d_ns.jobs.benchmarks.triage import training_state
@@ -223,6 +224,14 @@ def test_git_commit_is_unknown_outside_a_checkout(tmp_path):
     assert git_commit(tmp_path) == ("unknown", None)
     commit, _ = git_commit()
     assert commit == "unknown" or len(commit) == 40
+
+
+def test_records_name_the_packages_and_cpu_that_can_move_the_figures(monkeypatch):
+    monkeypatch.setattr(records, "NUMERIC_PACKAGES", ("torch", "numpy", "no-such-package-dualdiff3d"))
+    versions = records.package_versions()
+    assert versions == {"torch": torch.__version__.split("+")[0], "numpy": np.__version__,
+                        "no-such-package-dualdiff3d": "absent"}
+    assert records.cpu_name().endswith(", " + torch.backends.cpu.get_cpu_capability())
 
 
 def test_harness_and_report_are_console_scripts_run_from_anywhere(tmp_path):

@@ -4,9 +4,11 @@ loop summary and saved PNGs, or a failed run's error; and the environment every 
 from __future__ import annotations
 
 import datetime
+import importlib.metadata
 import io
 import json
 import math
+import platform
 import subprocess
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
@@ -51,6 +53,42 @@ def card_name() -> str:
         return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
     except Exception:  # noqa: BLE001 - the card name is informative only; a broken driver must not stop the runs
         return "unknown"
+
+
+NUMERIC_PACKAGES = ("torch", "torchvision", "numpy", "scipy", "pillow", "nerfstudio", "gsplat", "torchmetrics", "lpips",
+                    "pytorch-msssim", "pycolmap", "opencv-python-headless", "diffusers", "peft")
+"""Installed packages whose version can move a run's figures; every record names them. Short CPU trainings are
+sensitive to rounding: the same commands and training code gave other figures on another machine with a fresh
+environment (docs/experiments/2026-12-24-teacher-test-seeds.md), and without the versions nobody could say which."""
+
+
+def package_versions() -> Dict[str, str]:
+    """NUMERIC_PACKAGES' installed versions ("absent" where one is not installed)."""
+    versions = {}
+    for name in NUMERIC_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "absent"
+    return versions
+
+
+def cpu_name() -> str:
+    """The CPU's model (Linux's /proc/cpuinfo, else the platform's word) and the vector instructions torch uses."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import torch
+
+        return f"{model}, {torch.backends.cpu.get_cpu_capability()}"
+    except Exception:  # noqa: BLE001 - informative only, as the card name
+        return model
 
 
 # ------------------------------------------------------------------------------------------------ what a run leaves

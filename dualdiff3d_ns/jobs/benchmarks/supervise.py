@@ -31,7 +31,7 @@ from .plan import (
     tool,
     train_command,
 )
-from .records import card_name, collect, error_record, git_commit
+from .records import card_name, collect, cpu_name, error_record, git_commit, package_versions
 from .schema import append_record, read_records, teacher_row
 from .triage import append_segment, checkpoint_steps, training_state
 
@@ -160,7 +160,7 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
     check_common_overrides(settings.common, configs)
     commit, dirty = (settings.git_commit, None) if settings.git_commit else git_commit()
     env = {"git_commit": commit, "git_dirty": dirty, "card": card_name(), "host": platform.node(),
-           "python": platform.python_version()}
+           "python": platform.python_version(), "cpu": cpu_name(), "packages": package_versions()}
     teachers = teacher_runs(planned, settings, configs)
     todo = pending(planned, previous)
     if settings.jobs > 1:
