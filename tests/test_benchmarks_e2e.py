@@ -5,6 +5,7 @@ grids from its bundle."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 import os
@@ -70,7 +71,9 @@ def test_one_schema_valid_line_per_run_with_metrics_and_costs(bench):
         assert r["git_commit"] == "unknown" or len(r["git_commit"]) == 40
         # What can move the figures between machines is named: the CPU's vector unit and the packages' versions.
         assert r["cpu"].endswith(torch.backends.cpu.get_cpu_capability())
-        assert r["packages"]["torch"] == torch.__version__.split("+")[0] and r["packages"]["nerfstudio"] == "1.1.5"
+        assert r["packages"]["torch"] == importlib.metadata.version("torch")
+        assert r["packages"]["nerfstudio"] == importlib.metadata.version("nerfstudio")
+        assert r["omp_num_threads"] == os.environ.get("OMP_NUM_THREADS")  # one job at a time: the threads are not set
         assert len(r["split"]["train"]) == 4 and not set(r["split"]["train"]) & set(r["split"]["test"])
     assert plain["split"] == full["split"]
     shared = lambda r: {k: v for k, v in r["overrides"].items() if not k.startswith(schema.RRO + ".")}  # noqa: E731

@@ -4,6 +4,7 @@ runs; results are validated and finished runs are not run twice."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 from pathlib import Path
@@ -229,7 +230,7 @@ def test_git_commit_is_unknown_outside_a_checkout(tmp_path):
 def test_records_name_the_packages_and_cpu_that_can_move_the_figures(monkeypatch):
     monkeypatch.setattr(records, "NUMERIC_PACKAGES", ("torch", "numpy", "no-such-package-dualdiff3d"))
     versions = records.package_versions()
-    assert versions == {"torch": torch.__version__.split("+")[0], "numpy": np.__version__,
+    assert versions == {"torch": importlib.metadata.version("torch"), "numpy": np.__version__,
                         "no-such-package-dualdiff3d": "absent"}
     assert records.cpu_name().endswith(", " + torch.backends.cpu.get_cpu_capability())
 

@@ -29,17 +29,18 @@ TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=t
         # 0.05 (PSNR 16.65 vs 16.84, LPIPS 0.351 vs 0.375), too thin to say anything.
         "--set", f"optimizers.means.scheduler.max_steps={ITERS}"]
 SEEDS = [0, 1, 2]
-"""A perfect teacher's gain at this size is smaller than what rounding alone does to one seed: the same commands gave
-plain 17.02 dB / LPIPS 0.405 on 2026-12-21 and 17.44 / 0.376 on 2026-12-24 (an unfound set-up difference; the
-training code is the same), and seed 0's score margin fell from +0.48 to +0.02. So the claims below are means over
-three seeds (docs/experiments/2026-12-24-teacher-test-seeds.md)."""
+"""A perfect teacher's gain at this size is smaller than what a change of set-up can do to one seed: the same commands
+and training code gave plain 17.02 dB / LPIPS 0.405 on 2026-12-21 and 17.44 / 0.376 on 2026-12-24 (an unidentified
+set-up difference: another machine, packages installed afresh), and seed 0's score margin fell from +0.48 to +0.02.
+So the claims below are means over three seeds, and each margin sits about one standard error under its measured mean
+(docs/experiments/2026-12-24-teacher-test-seeds.md)."""
 SCORE_MARGIN = 0.1
 """The teacher-fed rows' PSNR − 10·LPIPS must beat their plain twins' by this much on average (measured: +0.32; per
 seed +0.02, +0.71, +0.22)."""
 LPIPS_MARGIN = 0.01
 """... their LPIPS be lower by this much on average (measured: −0.033; per seed −0.008, −0.070, −0.021)."""
 PSNR_COST_DB = 0.3
-"""... and their PSNR fall by less than this on average (measured: −0.02; per seed −0.07, +0.01, +0.01)."""
+"""... and their PSNR fall by less than this on average (measured: −0.018; per seed, unrounded, −0.07, +0.01, +0.01)."""
 ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
 
 
@@ -49,15 +50,17 @@ def table(tmp_path_factory, lpips_weights_dir):
     run_cli([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
              "--num-views", "16"], timeout=HANG_S, cwd=REPO)
     out = root / "out" / "results.jsonl"
-    # Sized for a slow, busy 2-core machine: about 12 minutes on the dev VM. The corrupted teacher's row needs one
-    # seed (it is refused whole), so a second call adds the other seeds of the two rows the means are taken over; it
-    # finds seed 0's runs done in `out` and trains only what is missing.
+    # About 12 minutes on the dev VM; HANG_S per call is sized for a slow, busy 2-core machine. The corrupted
+    # teacher's row needs one seed (it is refused whole), so a second call adds seeds 1 and 2 of the two rows the
+    # means are taken over: their teachers, plain and teacher-fed runs (6 runs; a teacher is per scene and seed).
     for methods, seeds in ((ROWS, SEEDS[:1]), (ROWS[:2], SEEDS[1:])):
         run_cli([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
                  "--views", "3", "--methods", *methods, "--seeds", *map(str, seeds), "--iters", str(ITERS),
                  "--refine-every", "20", "--validate-every", "5", *TINY, "--runs-dir", str(root / "runs"), "--out",
                  str(out), "--jobs", "2"], timeout=HANG_S, cwd=REPO)
-    records = {(r["method"], r["seed"]): r for r in schema.read_records(out)}
+    lines = schema.read_records(out)
+    records = {(r["method"], r["seed"]): r for r in lines}
+    assert len(lines) == len(records) == len(ROWS) + 2 * (len(SEEDS) - 1) + len(SEEDS)  # nothing trained twice
     return {"root": root, "out": out, "records": records}
 
 
@@ -88,10 +91,11 @@ def _mean_delta(table, key):
 
 def test_teacher_fed_runs_end_above_their_plain_twins(table):
     """Above = a higher PSNR − 10·LPIPS on the test views (the loop's own yardstick), with LPIPS lower, on average over
-    three seeds. PSNR is *not* raised at this size: 16 pseudo-views of a 27–30 dB teacher in 80 iterations buy
-    sharpness, not PSNR (docs/experiments/2026-12-21-teacher-test-regime.md; a longer schedule of 240 iterations
-    raised plain to ~19 dB and the guard then kept the plain twin on every seed). The PSNR bound keeps that cost from
-    growing unseen; raising PSNR is issue 21's open target."""
+    three seeds. A seed whose loop the guard reverted counts with Δ 0. PSNR is *not* raised at this size: 16 pseudo-views
+    of a 27–30 dB teacher in 80 iterations buy sharpness, not PSNR (docs/experiments/2026-12-21-teacher-test-regime.md;
+    with 240 iterations, 120 of them plain, plain reached ~19 dB and the guard kept the plain twin on every seed:
+    docs/experiments/2026-12-24-teacher-test-seeds.md). The PSNR bound keeps that cost from growing unseen; raising
+    PSNR is issue 21's open target."""
     rows = table["records"]
     for seed in SEEDS:
         fed = rows["dualdiff3d-teacher", seed]

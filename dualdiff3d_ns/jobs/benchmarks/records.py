@@ -1,5 +1,6 @@
 """The JSON line of one benchmark run (the schema of schema.py): a finished run's metrics, split, schedule, costs,
-loop summary and saved PNGs, or a failed run's error; and the environment every line records (git commit, card)."""
+loop summary and saved PNGs, or a failed run's error; and the environment every line records (git commit, card, CPU,
+threads, package versions)."""
 
 from __future__ import annotations
 
@@ -57,9 +58,9 @@ def card_name() -> str:
 
 NUMERIC_PACKAGES = ("torch", "torchvision", "numpy", "scipy", "pillow", "nerfstudio", "gsplat", "torchmetrics", "lpips",
                     "pytorch-msssim", "pycolmap", "opencv-python-headless", "diffusers", "peft")
-"""Installed packages whose version can move a run's figures; every record names them. Short CPU trainings are
-sensitive to rounding: the same commands and training code gave other figures on another machine with a fresh
-environment (docs/experiments/2026-12-24-teacher-test-seeds.md), and without the versions nobody could say which."""
+"""Installed packages whose version can move a run's figures; every record names them. The same commands and training
+code gave other figures in a freshly installed environment (docs/experiments/2026-12-24-teacher-test-seeds.md), and
+without the versions nobody could say which package moved them."""
 
 
 def package_versions() -> Dict[str, str]:

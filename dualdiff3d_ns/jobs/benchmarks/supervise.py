@@ -160,7 +160,9 @@ def run_matrix(runs: Sequence[Run], settings: Settings) -> Tuple[List[Dict[str, 
     check_common_overrides(settings.common, configs)
     commit, dirty = (settings.git_commit, None) if settings.git_commit else git_commit()
     env = {"git_commit": commit, "git_dirty": dirty, "card": card_name(), "host": platform.node(),
-           "python": platform.python_version(), "cpu": cpu_name(), "packages": package_versions()}
+           "python": platform.python_version(), "cpu": cpu_name(), "packages": package_versions(),
+           # None: torch's default, a thread per core (2+ threads made CPU training differ to the digit before 39d7e1d)
+           "omp_num_threads": child_env(settings.jobs).get("OMP_NUM_THREADS")}
     teachers = teacher_runs(planned, settings, configs)
     todo = pending(planned, previous)
     if settings.jobs > 1:
