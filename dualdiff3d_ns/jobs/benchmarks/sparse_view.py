@@ -80,7 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--jobs", type=int, default=None, help="runs trained at once (default: the scale's; cpu: 2)")
     add("--ablation", action="store_true",
         help=f"the paper's ablation: {ABLATION_VIEWS} views, presets {ABLATION[0].preset} ... {ABLATION[-1].preset}")
-    add("--iters", type=int, default=None, help="training iterations of every method (paper: 60000; cpu: 1000)")
+    add("--iters", type=int, default=None, help="training iterations of every method (default: the scale's; "
+        + "; ".join(f"{k}: {v.iterations}" for k, v in SCALES.items()) + ")")
     add("--plain-iters", type=int, default=None, help="iterations before the first round (default iters/2)")
     add("--refine-every", type=int, default=None, help="iterations between rounds (default: 15 rounds, 2000 at 60k)")
     add("--validate-every", type=int, default=None, help="iterations between validations (default refine-every/4)")
