@@ -13,7 +13,9 @@ from pathlib import Path
 from typing import List, Optional, Sequence
 
 import pytest
+import torch
 
+from dualdiff3d_ns.jobs.benchmarks.records import cpu_name
 from dualdiff3d_ns.presets import cli_flags, preset_overrides
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,6 +40,16 @@ if (SHARED / "weights").is_dir():
     os.environ.setdefault("DUALDIFF3D_WEIGHTS_DIR", str(SHARED / "weights"))
 # torch >= 2.6 refuses nerfstudio checkpoints without this (ns-eval, ns-viewer, --load-dir).
 os.environ.setdefault("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The machine the suite ran on, printed last (beside the slowest tests): a slow run can then be told from a slow
+    or crowded machine. CI's run of b39f760 took 2,468 s where 5c00208's took 938 s, with little test work added, and
+    nothing said which machine either had run on."""
+    terminalreporter.write_line(
+        f"machine: {os.cpu_count()} CPUs ({cpu_name()}), {len(os.sched_getaffinity(0))} usable, torch "
+        f"{torch.__version__} on {torch.get_num_threads()} threads, OMP_NUM_THREADS="
+        f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
 def digest(path: Path) -> str:
