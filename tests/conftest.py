@@ -49,7 +49,8 @@ def pytest_terminal_summary(terminalreporter) -> None:
     terminalreporter.write_line(
         f"machine: {os.cpu_count()} CPUs ({cpu_name()}), {len(os.sched_getaffinity(0))} usable, torch "
         f"{torch.__version__} on {torch.get_num_threads()} threads, OMP_NUM_THREADS="
-        f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+        f"{os.environ.get('OMP_NUM_THREADS', 'unset')}, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}, "
+        f"pytest-xdist workers {getattr(terminalreporter.config.option, 'numprocesses', None) or 'none'}")
 
 
 def digest(path: Path) -> str:
