@@ -12,8 +12,14 @@ import tempfile
 from pathlib import Path
 from typing import List, Optional, Sequence
 
-import pytest
-import torch
+# One intra-op thread per process, the tests' and the console scripts' they start (inherited), unless the caller says
+# otherwise: pytest-xdist runs one worker per core, and a second thread per process on a shared core only spin-waits
+# (in the first two-worker run the CLI and RRO e2e fixtures' trainings took 144 s each, against 57 s and 38 s serially).
+# Set before torch is imported, so that this process's thread pool starts with it too.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from dualdiff3d_ns.jobs.benchmarks.records import cpu_name
 from dualdiff3d_ns.presets import cli_flags, preset_overrides
