@@ -402,8 +402,9 @@ class DualDiff3DTrainer(Trainer):
         self._twin_fork = {"step": step, "state": self._state()}
 
     def _plain_twin_guard(self, datamanager: RRODatamanager) -> None:
-        """Train the plain continuation from the RRO phase's start, validate it against the RRO result (the final
-        guard's score), keep the better scene; the loop's record, pool and decisions stay those of the RRO phase."""
+        """Train the plain continuation from the RRO phase's start, validate it against the RRO result, keep the RRO
+        result only if it passes RollbackGuard.prefers_plain_twin (score and two bounds); the loop's record, pool and
+        decisions stay those of the RRO phase."""
         loop = datamanager.rro_loop
         fork, self._twin_fork = self._twin_fork, None  # the final checkpoint carries no fork
         if (loop is None or not loop.config.final_guard or not loop.config.final_guard_plain_twin
@@ -414,7 +415,7 @@ class DualDiff3DTrainer(Trainer):
                         "this version, or the phase began before a resume from such a checkpoint)")
             return
         model, last, start = self.pipeline.model, self.step, fork["step"]
-        rro_score = loop.validation_psnr(model)
+        rro_metrics = loop.validation_metrics(model)
         rro_state = self._state()
         rro_extra = rro_state["pipeline"].get("datamanager._extra_state")
         CONSOLE.print(f"[bold][RRO] plain twin: training steps {start}..{last} on the real views only, from the RRO "
@@ -438,20 +439,25 @@ class DualDiff3DTrainer(Trainer):
         finally:
             loop.suspended = False
         interrupted = getattr(self, "_stop_signal", None) is not None or error is not None
-        twin_score = float("nan") if interrupted else loop.validation_psnr(model)
-        keep_twin = not interrupted and twin_score > rro_score
+        twin_metrics = None if interrupted else loop.validation_metrics(model)
+        keep_twin = twin_metrics is not None and loop.prefers_plain_twin(rro_metrics, twin_metrics)
         if keep_twin:
             if rro_extra is not None:
                 datamanager.set_extra_state(rro_extra)  # the RRO phase's record and pool, the twin's scene
         else:
             self._load_state(rro_state, last)
-        twin = {"twin_score": None if interrupted else twin_score, "rro_score": rro_score,
-                "kept": "plain twin" if keep_twin else "rro", "seconds": round(time.perf_counter() - t0, 2),
-                "interrupted": interrupted, **({"error": error} if error else {})}
+        measured = lambda m, key: None if m is None or m[key] != m[key] else m[key]  # noqa: E731 - NaN: not measured
+        twin = {f"{who}_{key}": measured(m, key) for who, m in (("twin", twin_metrics), ("rro", rro_metrics))
+                for key in ("score", "psnr", "lpips")}
+        twin.update({"rule": loop.twin_rule(), "kept": "plain twin" if keep_twin else "rro",
+                     "seconds": round(time.perf_counter() - t0, 2), "interrupted": interrupted,
+                     **({"error": error} if error else {})})
         loop.record_plain_twin(twin)
         style = "bold yellow" if keep_twin else "bold green"
         if interrupted:
             CONSOLE.print(f"[bold yellow][RRO] plain twin stopped ({error or 'stop signal'}): kept the RRO result")
         else:
-            CONSOLE.print(f"[{style}][RRO] plain twin validates at {twin_score:.2f}, the RRO result at {rro_score:.2f} "
-                          f"-> kept {'the plain twin' if keep_twin else 'the RRO result'}")
+            lpips = lambda m: "" if m["lpips"] != m["lpips"] else f" / LPIPS {m['lpips']:.4f}"  # noqa: E731
+            CONSOLE.print(f"[{style}][RRO] plain twin validates at PSNR {twin_metrics['psnr']:.2f}{lpips(twin_metrics)}, "
+                          f"the RRO result at {rro_metrics['psnr']:.2f}{lpips(rro_metrics)} -> kept "
+                          f"{'the plain twin' if keep_twin else 'the RRO result'} ({loop.twin_rule()})")

@@ -19,7 +19,7 @@ from dualdiff3d_ns.method_configs import _optimizers
 from dualdiff3d_ns.model import DualDiff3DModelConfig
 from dualdiff3d_ns.paper import DIFIX_HUB_ID
 from dualdiff3d_ns.rro.cdw import CONFIDENCE_TERMS, CDWConfig
-from dualdiff3d_ns.rro.config import RROConfig
+from dualdiff3d_ns.rro.config import RROConfig, RROConfigError
 from dualdiff3d_ns.rro.loop import RROLoop, ViewSet
 from dualdiff3d_ns.rro.pool import PseudoViewPool
 from dualdiff3d_ns.rro.psf import PSFConfig
@@ -333,3 +333,25 @@ def test_final_guard_off_or_without_rounds_does_nothing_and_survives_a_checkpoin
     torch.save(loop.state_dict(), tmp_path / "loop.ckpt")
     other.load_state_dict(torch.load(tmp_path / "loop.ckpt", weights_only=True))
     assert other.best_psnr == loop.best_psnr and other.finish(20, model, optimizers)["kept"] == "best"
+
+
+def test_the_plain_twin_wins_unless_the_rro_result_scores_higher_within_both_loss_bounds():
+    """The plain twin's rule bounds each number as well as the combined score: a PSNR loss of more than 0.1 dB bought
+    with LPIPS (a higher score) keeps the twin, and so does an LPIPS loss of more than 0.01 bought with PSNR."""
+    prefers = _loop(_model()).prefers_plain_twin  # rro.final_guard_max_psnr_loss_db 0.1, max_lpips_loss 0.01
+    score = lambda psnr, lpips: {"psnr": psnr, "lpips": lpips, "score": psnr - 10 * lpips}  # noqa: E731
+    twin = score(17.555, 0.3613)
+    assert prefers(score(17.320, 0.3133), twin)  # -0.235 dB, LPIPS -0.048: score +0.25, yet the twin wins
+    assert not prefers(score(17.480, 0.3133), twin)  # -0.075 dB is within the bound: the higher score wins
+    assert prefers(score(17.900, 0.3750), twin)  # +0.35 dB but LPIPS +0.014
+    assert not prefers(score(17.700, 0.3680), twin)  # LPIPS +0.007 within its bound, score higher
+    assert prefers(score(17.555, 0.3613), twin)  # a tie keeps the twin (the RRO result must be better)
+    assert prefers(score(17.600, 0.3700), twin)  # within both bounds but a lower score
+    # LPIPS not measured (views under LPIPS_MIN_SIZE): the score is PSNR, and it decides.
+    nan = float("nan")
+    assert not prefers({"psnr": 22.1, "lpips": nan, "score": 22.1}, {"psnr": 22.0, "lpips": nan, "score": 22.0})
+    assert prefers({"psnr": 21.9, "lpips": nan, "score": 21.9}, {"psnr": 22.0, "lpips": nan, "score": 22.0})
+    stricter = _loop(_model(), final_guard_max_psnr_loss_db=0.0).prefers_plain_twin
+    assert stricter(score(17.480, 0.3133), twin)
+    with pytest.raises(RROConfigError, match="final_guard_max_lpips_loss"):
+        RROConfig(final_guard_max_lpips_loss=-0.01)

@@ -12,8 +12,10 @@ import torch
 
 from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices, world_fit_indices
 from dualdiff3d_ns.errors import DualDiff3DError
+from dualdiff3d_ns.jobs.benchmarks.plan import DATAPARSER, Run, teacher_split
 from dualdiff3d_ns.jobs.benchmarks.schema import (
     BASE_OF,
+    TEACHER,
     TEACHER_PLUGIN,
     BenchmarkError,
     teacher_method,
@@ -114,6 +116,26 @@ def test_world_views_give_a_teacher_the_students_frame():
     assert world_fit_indices(student, SparseSplitConfig(num_train_views=3), 20) == student["train"]
     with pytest.raises(DualDiff3DError, match="world_views"):
         world_fit_indices(teacher, SparseSplitConfig(num_train_views=17, world_views=[0]), 20)  # a test view
+
+
+def test_a_teacher_never_trains_on_a_view_the_student_is_tested_or_validated_on(tmp_path):
+    """fern's 20 images: test 0, 8, 16; the student's two validation views stay out of the teacher's 15 training views
+    (and follow a --set of the student's split); the teacher validates on them too and shares the student's frame."""
+    np.save(tmp_path / "poses_bounds.npy", np.zeros((20, 17)))
+    run = Run(tmp_path, 3, TEACHER, 0)
+    student = sparse_split_indices(20, SparseSplitConfig(num_train_views=3))
+    fields = teacher_split(run, {})
+    split = f"{DATAPARSER}.split"
+    judged = set(student["test"]) | set(student["val"])
+    assert len(judged) == 5 and fields[f"{split}.train_views"] == [i for i in range(20) if i not in judged]
+    assert fields[f"{split}.num_train_views"] == 15 and fields[f"{split}.val_views"] == student["val"]
+    assert fields[f"{split}.world_views"] == student["train"]
+    wider = teacher_split(run, {f"{split}.num_val_views": 6})
+    assert fields[f"{split}.world_views"] == wider[f"{split}.world_views"] and len(wider[f"{split}.val_views"]) == 6
+    assert wider[f"{split}.num_train_views"] == 11 and not set(wider[f"{split}.train_views"]) & set(wider[f"{split}.val_views"])
+    teacher = sparse_split_indices(20, SparseSplitConfig(
+        num_train_views=15, train_views=fields[f"{split}.train_views"], val_views=fields[f"{split}.val_views"]))
+    assert teacher["val"] == student["val"] and teacher["test"] == student["test"]  # the dataparser accepts it
 
 
 def test_the_llff_world_frame_of_a_teacher_equals_the_students(sample_scene):

@@ -35,12 +35,13 @@ set-up difference: another machine, packages installed afresh), and seed 0's sco
 So the claims below are means over three seeds, and each margin sits about one standard error under its measured mean
 (docs/experiments/2026-12-24-teacher-test-seeds.md)."""
 SCORE_MARGIN = 0.1
-"""The teacher-fed rows' PSNR − 10·LPIPS must beat their plain twins' by this much on average (measured: +0.32; per
-seed +0.02, +0.71, +0.22)."""
+"""The teacher-fed rows' PSNR − 10·LPIPS must beat their plain twins' by this much on average (measured 2026-12-25,
+with the teacher kept off the validation views and the plain twin's loss bounds: +0.32; per seed 0.00 (seed 0 ends
+as its twin: it validated 0.235 dB below it), +0.72, +0.25)."""
 LPIPS_MARGIN = 0.01
-"""... their LPIPS be lower by this much on average (measured: −0.033; per seed −0.008, −0.070, −0.021)."""
+"""... their LPIPS be lower by this much on average (measured: −0.032; per seed 0.000, −0.071, −0.024)."""
 PSNR_COST_DB = 0.3
-"""... and their PSNR fall by less than this on average (measured: −0.018; per seed, unrounded, −0.07, +0.01, +0.01)."""
+"""... and their PSNR fall by less than this on average (measured: +0.004; per seed 0.000, +0.008, +0.003)."""
 ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
 
 
@@ -64,12 +65,13 @@ def table(tmp_path_factory, lpips_weights_dir):
     return {"root": root, "out": out, "records": records}
 
 
-def test_the_teacher_trains_once_on_every_non_test_view_in_the_students_frame(table):
+def test_the_teacher_trains_once_on_every_view_the_student_is_not_judged_on_in_the_students_frame(table):
     for seed in SEEDS:
         teacher, plain = table["records"]["teacher", seed], table["records"]["dualdiff3d-plain", seed]
         assert teacher["status"] == "ok" and teacher["iterations"] == 3 * ITERS
-        assert sorted(teacher["split"]["train"]) == [i for i in range(16) if i % 8 != 0]  # 14 views, no test view
-        assert teacher["split"]["test"] == plain["split"]["test"]
+        judged = set(plain["split"]["test"]) | set(plain["split"]["val"])  # test views 0 and 8, two validation views
+        assert len(judged) == 4 and sorted(teacher["split"]["train"]) == [i for i in range(16) if i not in judged]
+        assert teacher["split"]["test"] == plain["split"]["test"] and teacher["split"]["val"] == plain["split"]["val"]
         assert teacher["overrides"]["pipeline.datamanager.dataparser.split.world_views"] == plain["split"]["train"]
 
 

@@ -2,7 +2,8 @@
 validation on views never trained on as test, the round's rollback_state and the rollback after `patience`
 non-improving validations, and the final guard (RROConfig.final_guard), which keeps the best validated scene.
 
-The score every decision compares is PSNR − rro.validation_lpips_db · LPIPS (dB). The part decides and remembers;
+The score the rollback and the final guard compare is PSNR − rro.validation_lpips_db · LPIPS (dB); the plain twin's
+comparison (`prefers_plain_twin`) also bounds the loss in each number. The part decides and remembers;
 the scene is copied and replaced only through the `SceneSurgery` it is handed (rro/pipeline.py).
 """
 
@@ -181,6 +182,19 @@ class RollbackGuard:
             f"{self.mode} views; {accepted} pseudo-views accepted) -> kept {kept}"
         )
         return record
+
+    def prefers_plain_twin(self, rro: Dict[str, float], twin: Dict[str, float]) -> bool:
+        """The plain twin's rule (rro.final_guard_plain_twin), on the `metrics` of each scene: the RRO result is kept
+        only if its score beats the twin's **and** it loses no more than rro.final_guard_max_psnr_loss_db in PSNR and
+        rro.final_guard_max_lpips_loss in LPIPS. The score alone let a PSNR loss through whenever LPIPS fell by a tenth
+        as much; each number has its own bound, as the loop promises its users. Where LPIPS was not measured (views
+        too small), PSNR and the score (then PSNR) decide."""
+        config = self.config
+        if twin["score"] >= rro["score"] or twin["psnr"] - rro["psnr"] > config.final_guard_max_psnr_loss_db:
+            return True
+        lpips_rro, lpips_twin = rro.get("lpips", float("nan")), twin.get("lpips", float("nan"))
+        measured = lpips_rro == lpips_rro and lpips_twin == lpips_twin  # NaN: not measured
+        return measured and lpips_rro - lpips_twin > config.final_guard_max_lpips_loss
 
     def record_plain_twin(self, twin: Dict[str, Any]) -> None:
         """What the trainer's plain-twin comparison saw and kept (part of the final guard's record)."""

@@ -304,13 +304,26 @@ class PlannedRun:
         return f"{self.run.views}v-s{self.run.seed}-{self.config_hash}"
 
 
-def teacher_split(run: Run) -> Dict[str, Any]:
-    """The teacher run's split fields: every non-test image trains, the world frame is the student's (its `views`
-    spaced training views), so the two share one frame."""
+STUDENT_SPLIT_FIELDS = ("test_every", "num_val_views", "validation", "val_views")
+"""SparseSplitConfig fields of the student's split that a --set may change and the teacher's split must follow."""
+
+
+def teacher_split(run: Run, overrides: Mapping[str, Any]) -> Dict[str, Any]:
+    """The teacher run's split fields: every image that is neither a test view nor one of the student's validation
+    views trains (the student's split from `overrides`, the run's fields so far); the student's validation views
+    validate it too; the world frame is the student's (its training views), so the two share one frame. A teacher
+    that trained on the validation views would hand the student their content through its pseudo-views, and the
+    rollback and the final guard, which validate there, would favour the loop on views it was shown (the flower
+    rows of the 2026-12-25 corruption study: better than plain on 8 validation views, worse on the 5 test views)."""
     num_images = int(np.load(run.scene / "poses_bounds.npy").shape[0])
-    student = sparse_split_indices(num_images, SparseSplitConfig(num_train_views=run.views))
-    non_test = num_images - len(student["test"])
-    return {f"{DATAPARSER}.split.num_train_views": non_test, f"{DATAPARSER}.split.world_views": student["train"]}
+    fields = {name: overrides[f"{DATAPARSER}.split.{name}"] for name in STUDENT_SPLIT_FIELDS
+              if f"{DATAPARSER}.split.{name}" in overrides}
+    student = sparse_split_indices(num_images, SparseSplitConfig(num_train_views=run.views, **fields))
+    seen = set(student["test"]) | set(student["val"])
+    train = [i for i in range(num_images) if i not in seen]
+    return {f"{DATAPARSER}.split.num_train_views": len(train), f"{DATAPARSER}.split.train_views": train,
+            f"{DATAPARSER}.split.val_views": list(student["val"]),
+            f"{DATAPARSER}.split.world_views": student["train"]}
 
 
 TEACHER_ITERATIONS_FACTOR = 3
@@ -358,8 +371,6 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     overrides: Dict[str, Any] = dict(method.overrides)
     overrides.update(settings.schedule.overrides(config))
     overrides[f"{DATAPARSER}.split.num_train_views"] = run.views
-    if run.method == TEACHER:
-        overrides.update(teacher_split(run))
     if teacher_row(run.method) is not None:
         teacher = plan_run(Run(run.scene, run.views, TEACHER, run.seed), settings, config_cache)
         overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, teacher, settings))
@@ -373,7 +384,8 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     for dotted, value in settings.common.items():
         if has_field(config, dotted):
             overrides[dotted] = value
-    if run.method == TEACHER:  # after --set: the teacher's own length and densification window win
+    if run.method == TEACHER:  # after --set: the teacher's own split, length and densification window win
+        overrides.update(teacher_split(run, overrides))
         overrides.update(teacher_schedule(config, settings.schedule, overrides))
     for dotted in overrides:
         if not has_field(config, dotted):

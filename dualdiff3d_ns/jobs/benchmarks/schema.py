@@ -79,7 +79,8 @@ def init_variant(name: str) -> "Tuple[str, str] | None":
 
 # ------------------------------------------------------------------------------------------- the teacher instrument
 TEACHER = "teacher"
-"""The teacher run of a scene and seed (teacher.py): plain 3DGS on every non-test view in the student's world frame."""
+"""The teacher run of a scene and seed (teacher.py): plain 3DGS on every view the student is neither tested
+nor validated on, in the student's world frame (plan.teacher_split)."""
 TEACHER_PLUGIN = "dualdiff3d_ns.jobs.benchmarks.teacher:make_teacher_refiner"
 TEACHER_PREFIX = "dualdiff3d-teacher"
 """Teacher-fed rows: dualdiff3d-teacher (s = 0), dualdiff3d-teacher-nocdw (s = 0, M = 1),
@@ -123,7 +124,7 @@ def teacher_row(name: str) -> "TeacherRow | None":
 def teacher_method(name: str) -> "BenchmarkMethod | None":
     """The benchmark method of a teacher-fed row or of the teacher run itself (None for other names)."""
     if name == TEACHER:
-        return BenchmarkMethod("dualdiff3d-plain", "teacher (every non-test view)")
+        return BenchmarkMethod("dualdiff3d-plain", "teacher (every view not tested or validated on)")
     row = teacher_row(name)
     if row is None:
         return None

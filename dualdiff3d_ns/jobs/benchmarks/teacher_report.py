@@ -14,6 +14,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from dualdiff3d_ns.jobs.figures import pyplot, save_figure
 
+from .init_report import family, init_of
 from .schema import TEACHER, teacher_row
 
 
@@ -34,12 +35,17 @@ def _fmt(value: Optional[float], digits: int, signed: bool = False) -> str:
     return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
 
 
+def _pair_key(record: Mapping[str, Any]) -> Tuple:
+    return (record["scene"], record["views"], record["seed"], record["iterations"], init_of(record))
+
+
 def paired(records: Sequence[Mapping[str, Any]]) -> List[Tuple[Dict[str, Any], Dict[str, Any]]]:
-    """(teacher-fed row, its plain base of the same scene, views, seed and iterations), in table order."""
-    plain = {(r["scene"], r["views"], r["seed"], r["iterations"]): r for r in records
-             if r["method"] == "dualdiff3d-plain"}
+    """(teacher-fed row, its plain base of the same scene, views, seed, iterations and initial points), in table
+    order. The base is found by its family: beside a random-init plain run of another table it is named
+    ``dualdiff3d-plain-init-<variant>`` (init_report.normalised)."""
+    plain = {_pair_key(r): r for r in records if family(r["method"]) == "dualdiff3d-plain"}
     rows = sorted((r for r in records if teacher_row(r["method"]) is not None), key=_row_key)
-    return [(r, plain[k]) for r in rows if (k := (r["scene"], r["views"], r["seed"], r["iterations"])) in plain]
+    return [(r, plain[k]) for r in rows if (k := _pair_key(r)) in plain]
 
 
 def teacher_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
