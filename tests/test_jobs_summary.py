@@ -22,3 +22,15 @@ def test_a_run_that_keeps_the_loop_names_the_scene():
                            "plain_twin": {"kept": "rro", "twin_score": 19.0, "rro_score": 21.5}}}
     title = summary_lines(METRICS, rro)
     assert "final guard kept the scene of step 120 (20.00 vs best 21.50" in title and "twin" not in title
+
+
+def test_a_twin_kept_by_a_loss_bound_names_psnr_and_lpips():
+    """Since the twin's rule bounds each number, a twin may win with a lower score: the title then gives both numbers."""
+    twin = {"kept": "plain twin", "twin_score": 13.94, "rro_score": 14.19, "twin_psnr": 17.555, "rro_psnr": 17.320,
+            "twin_lpips": 0.3613, "rro_lpips": 0.3133}
+    rro = {"rounds": 4, "accepted_views": 16, "rejected_views": 0, "rollbacks": 0,
+           "final_guard": {"kept": "final", "best_step": 150, "final_score": 14.19, "best_score": 14.0,
+                           "views": "held-out", "plain_twin": twin}}
+    title = summary_lines(METRICS, rro)
+    assert "validation PSNR 17.55 / LPIPS 0.361 vs the loop's 17.32 / LPIPS 0.313 on held-out views" in title
+    assert "ends as plain 3DGS" in title

@@ -55,8 +55,13 @@ def summary_lines(metrics: Dict[str, Any], rro: Optional[Dict[str, Any]]) -> str
             f"{guard.get('best_score', guard.get('best_psnr')):.2f} (validation score) on {guard['views']} views)")
         twin = (guard or {}).get("plain_twin") or {}
         if twin.get("kept") == "plain twin":  # the run ends as its plain twin: say so, the loop's scene was dropped
-            kept = (f"; final guard kept the plain twin (validation score {twin['twin_score']:.2f} vs the loop's "
-                    f"{twin['rro_score']:.2f} on {guard['views']} views): this run ends as plain 3DGS")
+            if twin.get("twin_psnr") is not None and twin.get("rro_psnr") is not None:  # logged since 2026-12-25
+                lpips = lambda who: "" if twin.get(f"{who}_lpips") is None else f" / LPIPS {twin[f'{who}_lpips']:.3f}"  # noqa: E731
+                seen = (f"validation PSNR {twin['twin_psnr']:.2f}{lpips('twin')} vs the loop's "
+                        f"{twin['rro_psnr']:.2f}{lpips('rro')}")
+            else:
+                seen = f"validation score {twin['twin_score']:.2f} vs the loop's {twin['rro_score']:.2f}"
+            kept = f"; final guard kept the plain twin ({seen} on {guard['views']} views): this run ends as plain 3DGS"
         text += (f"\nRRO: {rro['rounds']} rounds, {rro['accepted_views']} pseudo-views accepted / "
                  f"{rro['rejected_views']} rejected, {rro['rollbacks']} rollbacks{kept}")
     return text
