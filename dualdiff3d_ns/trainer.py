@@ -458,6 +458,7 @@ class DualDiff3DTrainer(Trainer):
             CONSOLE.print(f"[bold yellow][RRO] plain twin stopped ({error or 'stop signal'}): kept the RRO result")
         else:
             lpips = lambda m: "" if m["lpips"] != m["lpips"] else f" / LPIPS {m['lpips']:.4f}"  # noqa: E731
-            CONSOLE.print(f"[{style}][RRO] plain twin validates at PSNR {twin_metrics['psnr']:.2f}{lpips(twin_metrics)}, "
+            CONSOLE.print(f"[{style}][RRO] plain twin validates at PSNR {twin_metrics['psnr']:.2f}"
+                          f"{lpips(twin_metrics)}, "
                           f"the RRO result at {rro_metrics['psnr']:.2f}{lpips(rro_metrics)} -> kept "
                           f"{'the plain twin' if keep_twin else 'the RRO result'} ({loop.twin_rule()})")

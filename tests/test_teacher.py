@@ -132,7 +132,8 @@ def test_a_teacher_never_trains_on_a_view_the_student_is_tested_or_validated_on(
     assert fields[f"{split}.world_views"] == student["train"]
     wider = teacher_split(run, {f"{split}.num_val_views": 6})
     assert fields[f"{split}.world_views"] == wider[f"{split}.world_views"] and len(wider[f"{split}.val_views"]) == 6
-    assert wider[f"{split}.num_train_views"] == 11 and not set(wider[f"{split}.train_views"]) & set(wider[f"{split}.val_views"])
+    assert wider[f"{split}.num_train_views"] == 11
+    assert not set(wider[f"{split}.train_views"]) & set(wider[f"{split}.val_views"])
     teacher = sparse_split_indices(20, SparseSplitConfig(
         num_train_views=15, train_views=fields[f"{split}.train_views"], val_views=fields[f"{split}.val_views"]))
     assert teacher["val"] == student["val"] and teacher["test"] == student["test"]  # the dataparser accepts it

@@ -56,7 +56,10 @@ def summary_lines(metrics: Dict[str, Any], rro: Optional[Dict[str, Any]]) -> str
         twin = (guard or {}).get("plain_twin") or {}
         if twin.get("kept") == "plain twin":  # the run ends as its plain twin: say so, the loop's scene was dropped
             if twin.get("twin_psnr") is not None and twin.get("rro_psnr") is not None:  # logged since 2026-12-25
-                lpips = lambda who: "" if twin.get(f"{who}_lpips") is None else f" / LPIPS {twin[f'{who}_lpips']:.3f}"  # noqa: E731
+                def lpips(who: str) -> str:
+                    value = twin.get(f"{who}_lpips")
+                    return "" if value is None else f" / LPIPS {value:.3f}"
+
                 seen = (f"validation PSNR {twin['twin_psnr']:.2f}{lpips('twin')} vs the loop's "
                         f"{twin['rro_psnr']:.2f}{lpips('rro')}")
             else:

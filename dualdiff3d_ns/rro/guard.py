@@ -196,6 +196,13 @@ class RollbackGuard:
         measured = lpips_rro == lpips_rro and lpips_twin == lpips_twin  # NaN: not measured
         return measured and lpips_rro - lpips_twin > config.final_guard_max_lpips_loss
 
+    def twin_rule(self) -> str:
+        """`prefers_plain_twin` in words (logged with its decision)."""
+        c = self.config
+        return (f"RRO kept if its score (PSNR - {c.validation_lpips_db:g}*LPIPS) is higher, PSNR at most "
+                f"{c.final_guard_max_psnr_loss_db:g} dB lower and LPIPS at most "
+                f"{c.final_guard_max_lpips_loss:g} higher")
+
     def record_plain_twin(self, twin: Dict[str, Any]) -> None:
         """What the trainer's plain-twin comparison saw and kept (part of the final guard's record)."""
         if self.state.final_guard is not None:

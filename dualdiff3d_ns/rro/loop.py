@@ -182,14 +182,12 @@ class RROLoop:
         return self.guard.metrics(model)
 
     def prefers_plain_twin(self, rro: Dict[str, float], twin: Dict[str, float]) -> bool:
-        """Whether the plain twin's validation `twin` beats the RRO result's `rro` (RollbackGuard.prefers_plain_twin)."""
+        """Whether the plain twin's validation `twin` beats the RRO result's `rro` (RollbackGuard's rule)."""
         return self.guard.prefers_plain_twin(rro, twin)
 
     def twin_rule(self) -> str:
-        """The plain twin's rule in words (logged with its decision)."""
-        c = self.config
-        return (f"RRO kept if its score (PSNR - {c.validation_lpips_db:g}*LPIPS) is higher, PSNR at most "
-                f"{c.final_guard_max_psnr_loss_db:g} dB lower and LPIPS at most {c.final_guard_max_lpips_loss:g} higher")
+        """The plain twin's rule in words (RollbackGuard.twin_rule)."""
+        return self.guard.twin_rule()
 
     def accepted_views(self) -> int:
         """Pseudo-views accepted over the run (0: nothing ever reached training, the run is the plain run)."""

@@ -3,8 +3,8 @@
 No refiner we can train here beats its input on an unseen scene, and the paper's weights cannot be had, so the loop
 is measured with pseudo-views whose quality we control. The *teacher* is a plain 3DGS trained on every image of the
 scene that the student is neither tested nor validated on (fern: 15 of 20; never a test or validation image, whose
-content would otherwise reach the student through the pseudo-views and bias its validation) in the student's world frame
-(``split.world_views`` = the student's training views), so a pose of the student is a pose of the teacher. Its
+content would otherwise reach the student through the pseudo-views and bias its validation) in the student's world
+frame (``split.world_views`` = the student's training views), so a pose of the student is a pose of the teacher. Its
 "refinement" of a PSF camera's render is the teacher's render from that camera, optionally corrupted at a strength
 s in [0, 1] (0 = the teacher itself):
 
@@ -66,7 +66,8 @@ class TeacherSpec:
     """What one teacher-fed run uses (the JSON file given as rro.refiner_weights)."""
 
     teacher_config: Path
-    """config.yml of the teacher run (plain 3DGS on every view neither tested nor validated on, in the student's world frame)."""
+    """config.yml of the teacher run (plain 3DGS on every view neither tested nor validated on, in the student's
+    world frame)."""
     corruption: str = "none"
     """One of CORRUPTIONS."""
     strength: float = 0.0
