@@ -130,13 +130,20 @@ def test_a_teacher_never_trains_on_a_view_the_student_is_tested_or_validated_on(
     assert len(judged) == 5 and fields[f"{split}.train_views"] == [i for i in range(20) if i not in judged]
     assert fields[f"{split}.num_train_views"] == 15 and fields[f"{split}.val_views"] == student["val"]
     assert fields[f"{split}.world_views"] == student["train"]
-    wider = teacher_split(run, {f"{split}.num_val_views": 6})
+    wider = teacher_split(run, {f"{split}.num_val_views": 6})  # the student's fields as plan_run hands them over
     assert fields[f"{split}.world_views"] == wider[f"{split}.world_views"] and len(wider[f"{split}.val_views"]) == 6
     assert wider[f"{split}.num_train_views"] == 11
     assert not set(wider[f"{split}.train_views"]) & set(wider[f"{split}.val_views"])
     teacher = sparse_split_indices(20, SparseSplitConfig(
         num_train_views=15, train_views=fields[f"{split}.train_views"], val_views=fields[f"{split}.val_views"]))
     assert teacher["val"] == student["val"] and teacher["test"] == student["test"]  # the dataparser accepts it
+    # A student validated on its own training views hides nothing from the teacher: every non-test view trains it.
+    on_train = teacher_split(run, {f"{split}.validation": "train"})
+    assert on_train[f"{split}.train_views"] == [i for i in range(20) if i % 8] and f"{split}.val_views" not in on_train
+    sparse_split_indices(20, SparseSplitConfig(num_train_views=17, train_views=on_train[f"{split}.train_views"]))
+    # An explicit student split moves the teacher's frame and held-out views with it.
+    chosen = teacher_split(run, {f"{split}.train_views": [2, 9, 18]})
+    assert chosen[f"{split}.world_views"] == [2, 9, 18] and not {2, 9, 18} & set(chosen.get(f"{split}.val_views", []))
 
 
 def test_the_llff_world_frame_of_a_teacher_equals_the_students(sample_scene):

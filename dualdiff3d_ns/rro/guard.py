@@ -188,7 +188,7 @@ class RollbackGuard:
         only if its score beats the twin's **and** it loses no more than rro.final_guard_max_psnr_loss_db in PSNR and
         rro.final_guard_max_lpips_loss in LPIPS. The score alone let a PSNR loss through whenever LPIPS fell by a tenth
         as much; each number has its own bound, as the loop promises its users. Where LPIPS was not measured (views
-        too small), PSNR and the score (then PSNR) decide."""
+        too small, or rro.validation_lpips_db = 0), PSNR and the score (then PSNR) decide."""
         config = self.config
         if twin["score"] >= rro["score"] or twin["psnr"] - rro["psnr"] > config.final_guard_max_psnr_loss_db:
             return True
@@ -199,6 +199,8 @@ class RollbackGuard:
     def twin_rule(self) -> str:
         """`prefers_plain_twin` in words (logged with its decision)."""
         c = self.config
+        if c.validation_lpips_db <= 0:  # metrics() measures no LPIPS then: the LPIPS bound cannot act
+            return "RRO kept if its validation PSNR is higher (LPIPS not measured: rro.validation_lpips_db = 0)"
         return (f"RRO kept if its score (PSNR - {c.validation_lpips_db:g}*LPIPS) is higher, PSNR at most "
                 f"{c.final_guard_max_psnr_loss_db:g} dB lower and LPIPS at most "
                 f"{c.final_guard_max_lpips_loss:g} higher")

@@ -17,7 +17,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from dualdiff3d_ns.config_fields import get_field, has_field
-from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices
+from dualdiff3d_ns.data.sparse_split import SparseSplitConfig, sparse_split_indices, val_is_held_out
 from dualdiff3d_ns.paper import PLAIN_ITERATIONS, REFINE_EVERY, TOTAL_ITERATIONS, VALIDATE_EVERY
 from dualdiff3d_ns.presets import PRESET_DIR, find_preset
 
@@ -304,26 +304,31 @@ class PlannedRun:
         return f"{self.run.views}v-s{self.run.seed}-{self.config_hash}"
 
 
-STUDENT_SPLIT_FIELDS = ("test_every", "num_val_views", "validation", "val_views")
+STUDENT_SPLIT_FIELDS = ("num_train_views", "train_views", "test_every", "num_val_views", "validation", "val_views")
 """SparseSplitConfig fields of the student's split that a --set may change and the teacher's split must follow."""
 
 
 def teacher_split(run: Run, overrides: Mapping[str, Any]) -> Dict[str, Any]:
     """The teacher run's split fields: every image that is neither a test view nor one of the student's validation
-    views trains (the student's split from `overrides`, the run's fields so far); the student's validation views
-    validate it too; the world frame is the student's (its training views), so the two share one frame. A teacher
+    views trains (the student's split from `overrides`, the run's fields so far; validation views that are the student's
+    training views hide nothing and are not left out); the student's held-out validation views validate it too; the world frame is the student's (its training views), so the two share one frame. A teacher
     that trained on the validation views would hand the student their content through its pseudo-views, and the
     rollback and the final guard, which validate there, would favour the loop on views it was shown (the flower
     rows of the 2026-12-25 corruption study: better than plain on 8 validation views, worse on the 5 test views)."""
     num_images = int(np.load(run.scene / "poses_bounds.npy").shape[0])
-    fields = {name: overrides[f"{DATAPARSER}.split.{name}"] for name in STUDENT_SPLIT_FIELDS
-              if f"{DATAPARSER}.split.{name}" in overrides}
-    student = sparse_split_indices(num_images, SparseSplitConfig(num_train_views=run.views, **fields))
-    seen = set(student["test"]) | set(student["val"])
+    fields = {"num_train_views": run.views, **{name: overrides[f"{DATAPARSER}.split.{name}"]
+                                               for name in STUDENT_SPLIT_FIELDS if f"{DATAPARSER}.split.{name}" in overrides}}
+    student = sparse_split_indices(num_images, SparseSplitConfig(**fields))
+    # Validation on the student's own training views (split.validation=train, or no image left) hides nothing: the
+    # teacher then trains on every non-test view and validates as its own split says.
+    held_out = val_is_held_out(student)
+    seen = set(student["test"]) | (set(student["val"]) if held_out else set())
     train = [i for i in range(num_images) if i not in seen]
-    return {f"{DATAPARSER}.split.num_train_views": len(train), f"{DATAPARSER}.split.train_views": train,
-            f"{DATAPARSER}.split.val_views": list(student["val"]),
-            f"{DATAPARSER}.split.world_views": student["train"]}
+    out = {f"{DATAPARSER}.split.num_train_views": len(train), f"{DATAPARSER}.split.train_views": train,
+           f"{DATAPARSER}.split.world_views": student["train"]}
+    if held_out:
+        out[f"{DATAPARSER}.split.val_views"] = list(student["val"])
+    return out
 
 
 TEACHER_ITERATIONS_FACTOR = 3

@@ -81,7 +81,7 @@ def teacher_table(records: Sequence[Mapping[str, Any]]) -> Optional[str]:
             f"{row.get('rollbacks', '–')} | {guard} | {quality} ({_fmt(info.get('low_psnr'), 2)}) |")
     lines += ["", "Δ = the row minus plain 3DGS of the same scene, seed and schedule (test views). Kept pixels: mean "
               "fraction of an accepted view's pixels with M ≥ τ_pix. Guard kept: final / best (a scene validated during "
-              "the run) / plain twin (the plain continuation validated better: the row is then plain 3DGS). Pseudo-view PSNR: I_refine (mean of the K "
+              "the run) / plain twin (the RRO result failed the plain twin's rule against the plain continuation, docs/rro.md: the row is then plain 3DGS). Pseudo-view PSNR: I_refine (mean of the K "
               "samples) against the teacher's render of the same camera, averaged over every candidate; in brackets "
               "the student's own render I_low against it. \"exact\": the teacher's render itself."]
     return "\n".join(lines)
