@@ -25,7 +25,7 @@ def test_a_run_that_keeps_the_loop_names_the_scene():
 
 
 def test_a_twin_kept_by_a_loss_bound_names_psnr_and_lpips():
-    """The twin's rule bounds each number, so a twin may win with a lower score: the title then gives both numbers."""
+    """The twin's rule asks for each number, so a twin may win with a lower score: the title then gives both numbers."""
     twin = {"kept": "plain twin", "twin_score": 13.94, "rro_score": 14.19, "twin_psnr": 17.555, "rro_psnr": 17.320,
             "twin_lpips": 0.3613, "rro_lpips": 0.3133}
     rro = {"rounds": 4, "accepted_views": 16, "rejected_views": 0, "rollbacks": 0,

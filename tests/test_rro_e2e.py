@@ -92,9 +92,9 @@ def test_training_runs_refinement_rounds_and_logs_every_decision(trained):
         k: v for k, v in guards[0].items() if k != "event"}
     # Views were accepted, so the plain continuation was trained too and the better-validating scene kept.
     assert len(twins) == 1 and summary["final_guard"]["plain_twin"] == {k: v for k, v in twins[0].items() if k != "event"}
-    twin = twins[0]  # the RRO result is kept only with a higher score, at most 0.1 dB / 0.01 LPIPS worse
+    twin = twins[0]  # the RRO result is kept only with a higher score, 0.1 dB more PSNR and at most 0.01 more LPIPS
     assert twin["rro_lpips"] is not None and twin["twin_lpips"] is not None  # the sample scene is LPIPS-sized
-    loses = (twin["twin_score"] >= twin["rro_score"] or twin["twin_psnr"] - twin["rro_psnr"] > 0.1
+    loses = (twin["twin_score"] >= twin["rro_score"] or twin["rro_psnr"] - twin["twin_psnr"] < 0.1
              or twin["rro_lpips"] - twin["twin_lpips"] > 0.01)
     assert twin["kept"] == ("plain twin" if loses else "rro") and "0.1 dB" in twin["rule"]
     assert twin["rro_score"] == pytest.approx(twin["rro_psnr"] - 10 * twin["rro_lpips"])

@@ -335,23 +335,30 @@ def test_final_guard_off_or_without_rounds_does_nothing_and_survives_a_checkpoin
     assert other.best_psnr == loop.best_psnr and other.finish(20, model, optimizers)["kept"] == "best"
 
 
-def test_the_plain_twin_wins_unless_the_rro_result_scores_higher_within_both_loss_bounds():
-    """The plain twin's rule bounds each number as well as the combined score: a PSNR loss of more than 0.1 dB bought
-    with LPIPS (a higher score) keeps the twin, and so does an LPIPS loss of more than 0.01 bought with PSNR."""
-    prefers = _loop(_model()).prefers_plain_twin  # rro.final_guard_max_psnr_loss_db 0.1, max_lpips_loss 0.01
+def test_the_plain_twin_wins_unless_the_rro_result_scores_higher_gains_psnr_and_keeps_lpips():
+    """The plain twin's rule asks for each number as well as the combined score: a PSNR loss bought with LPIPS (a
+    higher score) keeps the twin, so does a PSNR gain under 0.1 dB (what two validation views cannot resolve), and so
+    does an LPIPS loss of more than 0.01 bought with PSNR."""
+    prefers = _loop(_model()).prefers_plain_twin  # rro.final_guard_min_psnr_gain_db 0.1, max_lpips_loss 0.01
     score = lambda psnr, lpips: {"psnr": psnr, "lpips": lpips, "score": psnr - 10 * lpips}  # noqa: E731
     twin = score(17.555, 0.3613)
     assert prefers(score(17.320, 0.3133), twin)  # -0.235 dB, LPIPS -0.048: score +0.25, yet the twin wins
-    assert not prefers(score(17.480, 0.3133), twin)  # -0.075 dB is within the bound: the higher score wins
+    assert prefers(score(17.605, 0.3133), twin)  # +0.05 dB and a better LPIPS: within the noise, the twin wins
+    assert not prefers(score(17.680, 0.3133), twin)  # +0.125 dB and a better LPIPS: the RRO result
     assert prefers(score(17.900, 0.3750), twin)  # +0.35 dB but LPIPS +0.014
-    assert not prefers(score(17.700, 0.3680), twin)  # LPIPS +0.007 within its bound, score higher
+    assert not prefers(score(17.700, 0.3680), twin)  # +0.145 dB, LPIPS +0.007 within its bound, score higher
     assert prefers(score(17.555, 0.3613), twin)  # a tie keeps the twin (the RRO result must be better)
-    assert prefers(score(17.600, 0.3700), twin)  # within both bounds but a lower score
-    # LPIPS not measured (views under LPIPS_MIN_SIZE): the score is PSNR, and it decides.
+    assert prefers(score(17.660, 0.3720), twin)  # +0.105 dB, LPIPS +0.0107 over its bound
+    # LPIPS not measured (views under LPIPS_MIN_SIZE): the score is PSNR, and the PSNR gain decides.
     nan = float("nan")
-    assert not prefers({"psnr": 22.1, "lpips": nan, "score": 22.1}, {"psnr": 22.0, "lpips": nan, "score": 22.0})
-    assert prefers({"psnr": 21.9, "lpips": nan, "score": 21.9}, {"psnr": 22.0, "lpips": nan, "score": 22.0})
-    stricter = _loop(_model(), final_guard_max_psnr_loss_db=0.0).prefers_plain_twin
-    assert stricter(score(17.480, 0.3133), twin)
+    assert not prefers({"psnr": 22.15, "lpips": nan, "score": 22.15}, {"psnr": 22.0, "lpips": nan, "score": 22.0})
+    assert prefers({"psnr": 22.05, "lpips": nan, "score": 22.05}, {"psnr": 22.0, "lpips": nan, "score": 22.0})
+    # A negative margin is the PSNR loss allowed: -0.1 lets -0.075 dB through when LPIPS pays for it.
+    lenient = _loop(_model(), final_guard_min_psnr_gain_db=-0.1)
+    assert not lenient.prefers_plain_twin(score(17.480, 0.3133), twin)
+    assert lenient.twin_rule().endswith("PSNR at most 0.1 dB lower and LPIPS at most 0.01 higher")
+    assert "PSNR at least 0.1 dB higher" in _loop(_model()).twin_rule()
     with pytest.raises(RROConfigError, match="final_guard_max_lpips_loss"):
         RROConfig(final_guard_max_lpips_loss=-0.01)
+    with pytest.raises(RROConfigError, match="final_guard_min_psnr_gain_db"):
+        RROConfig(final_guard_min_psnr_gain_db=float("nan"))

@@ -3,7 +3,7 @@ validation on views never trained on as test, the round's rollback_state and the
 non-improving validations, and the final guard (RROConfig.final_guard), which keeps the best validated scene.
 
 The score the rollback and the final guard compare is PSNR − rro.validation_lpips_db · LPIPS (dB); the plain twin's
-comparison (`prefers_plain_twin`) also bounds the loss in each number. The part decides and remembers;
+comparison (`prefers_plain_twin`) also asks for a PSNR gain and bounds the LPIPS loss. The part decides and remembers;
 the scene is copied and replaced only through the `SceneSurgery` it is handed (rro/pipeline.py).
 """
 
@@ -185,12 +185,13 @@ class RollbackGuard:
 
     def prefers_plain_twin(self, rro: Dict[str, float], twin: Dict[str, float]) -> bool:
         """The plain twin's rule (rro.final_guard_plain_twin), on the `metrics` of each scene: the RRO result is kept
-        only if its score beats the twin's **and** it loses no more than rro.final_guard_max_psnr_loss_db in PSNR and
-        rro.final_guard_max_lpips_loss in LPIPS. The score alone let a PSNR loss through whenever LPIPS fell by a tenth
-        as much; each number has its own bound, as the loop promises its users. Where LPIPS was not measured (views
-        too small, or rro.validation_lpips_db = 0), PSNR and the score (then PSNR) decide."""
+        only if its score beats the twin's **and** its PSNR is at least rro.final_guard_min_psnr_gain_db higher
+        **and** its LPIPS at most rro.final_guard_max_lpips_loss higher. The score alone let a PSNR loss through
+        whenever LPIPS fell by a tenth as much, and a PSNR gain within what a few validation views can resolve ended
+        below plain on the test views; so each number has its own condition. Where LPIPS was not measured (views too
+        small, or rro.validation_lpips_db = 0), PSNR and the score (then PSNR) decide."""
         config = self.config
-        if twin["score"] >= rro["score"] or twin["psnr"] - rro["psnr"] > config.final_guard_max_psnr_loss_db:
+        if twin["score"] >= rro["score"] or rro["psnr"] - twin["psnr"] < config.final_guard_min_psnr_gain_db:
             return True
         lpips_rro, lpips_twin = rro.get("lpips", float("nan")), twin.get("lpips", float("nan"))
         measured = lpips_rro == lpips_rro and lpips_twin == lpips_twin  # NaN: not measured
@@ -199,10 +200,11 @@ class RollbackGuard:
     def twin_rule(self) -> str:
         """`prefers_plain_twin` in words (logged with its decision)."""
         c = self.config
+        gain = c.final_guard_min_psnr_gain_db
+        psnr = (f"PSNR at least {gain:g} dB higher" if gain >= 0 else f"PSNR at most {-gain:g} dB lower")
         if c.validation_lpips_db <= 0:  # metrics() measures no LPIPS then: the LPIPS bound cannot act
-            return "RRO kept if its validation PSNR is higher (LPIPS not measured: rro.validation_lpips_db = 0)"
-        return (f"RRO kept if its score (PSNR - {c.validation_lpips_db:g}*LPIPS) is higher, PSNR at most "
-                f"{c.final_guard_max_psnr_loss_db:g} dB lower and LPIPS at most "
+            return f"RRO kept if its validation {psnr} (LPIPS not measured: rro.validation_lpips_db = 0)"
+        return (f"RRO kept if its score (PSNR - {c.validation_lpips_db:g}*LPIPS) is higher, {psnr} and LPIPS at most "
                 f"{c.final_guard_max_lpips_loss:g} higher")
 
     def record_plain_twin(self, twin: Dict[str, Any]) -> None:
