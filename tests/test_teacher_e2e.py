@@ -14,7 +14,8 @@ from dualdiff3d_ns.jobs.benchmarks.report import load_inputs, write_report
 from tests.conftest import BIN, HANG_S, REPO, run_cli
 
 pytestmark = pytest.mark.slow
-ITERS = 160  # 80 plain, then 4 rounds every 20 (validation every 5); the teacher trains 3 x 160
+ITERS = 240  # 80 plain, then 8 rounds every 20 (validation every 5); the teacher trains 3 x 240
+PLAIN_ITERS = 80
 TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=torch",
         "--set", "pipeline.model.num_downscales=0", "--set", "pipeline.model.num_random=1000",
         "--set", "pipeline.model.warmup_length=10", "--set", "pipeline.model.refine_every=10",
@@ -27,21 +28,21 @@ TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=t
         # still move the geometry (the schedule that transferred most in docs/experiments/2026-12-18-teacher-loop.md,
         # round 4). Measured 2026-12-21 with the plain phase's decay instead: the same signs but a score margin of
         # 0.05 (PSNR 16.65 vs 16.84, LPIPS 0.351 vs 0.375), too thin to say anything.
-        "--set", f"optimizers.means.scheduler.max_steps={ITERS}"]
+        "--set", f"optimizers.means.scheduler.max_steps={ITERS}",
+        # Pseudo-views trained beside every real iteration, not instead of some, with the masked L1 alone: at 80x60
+        # the real views are still gaining at every iteration and AlexNet's deeper maps are a few pixels wide, and
+        # with the defaults (replace, eta 0.1) the fed rows validated 0.9-1.5 dB below their twins here
+        # (docs/experiments/2026-12-24-pseudo-view-path.md, part 2; docs/experiments/2026-12-25-guard-margin.md).
+        "--set", "pipeline.datamanager.rro.mixing=alongside", "--set", "pipeline.datamanager.rro.lpips_weight=0"]
 SEEDS = [0, 1, 2]
-"""A perfect teacher's gain at this size is smaller than what a change of set-up can do to one seed: the same commands
-and training code gave plain 17.02 dB / LPIPS 0.405 on 2026-12-21 and 17.44 / 0.376 on 2026-12-24 (an unidentified
-set-up difference: another machine, packages installed afresh), and seed 0's score margin fell from +0.48 to +0.02.
-So the claims below are means over three seeds, and each margin sits about one standard error under its measured mean
-(docs/experiments/2026-12-24-teacher-test-seeds.md)."""
-SCORE_MARGIN = 0.1
-"""The teacher-fed rows' PSNR − 10·LPIPS must beat their plain twins' by this much on average (measured 2026-12-25,
-with the teacher kept off the validation views and the plain twin's loss bounds: +0.32; per seed 0.00 (seed 0 ends
-as its twin: it validated 0.235 dB below it), +0.72, +0.25)."""
-LPIPS_MARGIN = 0.01
-"""... their LPIPS be lower by this much on average (measured: −0.032; per seed 0.000, −0.071, −0.024)."""
-PSNR_COST_DB = 0.3
-"""... and their PSNR fall by less than this on average (measured: +0.004; per seed 0.000, +0.008, +0.003)."""
+"""A perfect teacher's gain at this size is of the order of what a change of machine does to one seed (plain fern at
+the CPU scale: 23.98 dB on an AVX-512 VM, 24.29 on an AVX2 one, same commands), so the claims below are means over
+three seeds, each margin about half its measured mean (docs/experiments/2026-12-25-guard-margin.md)."""
+PSNR_MARGIN_DB = 0.3
+"""The teacher-fed rows' PSNR must beat their plain twins' by this much on average (measured 2026-12-25 on the AVX2
+dev VM, the guard asking for a 0.1 dB validation gain: +0.64; per seed +0.54, +0.55, +0.84, each the RRO result)."""
+LPIPS_MARGIN = 0.0
+"""... and their LPIPS be lower on average (measured: −0.008; per seed −0.005, +0.001, −0.021)."""
 ROWS = ["dualdiff3d-plain", "dualdiff3d-teacher", "dualdiff3d-teacher-noise-1"]
 
 
@@ -51,12 +52,13 @@ def table(tmp_path_factory, lpips_weights_dir):
     run_cli([str(BIN / "dualdiff3d-sample"), str(root / "scenes" / "sample"), "--width", "80", "--height", "60",
              "--num-views", "16"], timeout=HANG_S, cwd=REPO)
     out = root / "out" / "results.jsonl"
-    # About 12 minutes on the dev VM; HANG_S per call is sized for a slow, busy 2-core machine. The corrupted
+    # About 10 minutes on the dev VM; HANG_S per call is sized for a slow, busy 2-core machine. The corrupted
     # teacher's row needs one seed (it is refused whole), so a second call adds seeds 1 and 2 of the two rows the
     # means are taken over: their teachers, plain and teacher-fed runs (6 runs; a teacher is per scene and seed).
     for methods, seeds in ((ROWS, SEEDS[:1]), (ROWS[:2], SEEDS[1:])):
         run_cli([sys.executable, "-m", "dualdiff3d_ns.jobs.benchmarks.sparse_view", "--data-root", str(root / "scenes"),
                  "--views", "3", "--methods", *methods, "--seeds", *map(str, seeds), "--iters", str(ITERS),
+                 "--plain-iters", str(PLAIN_ITERS),
                  "--refine-every", "20", "--validate-every", "5", *TINY, "--runs-dir", str(root / "runs"), "--out",
                  str(out), "--jobs", "2"], timeout=HANG_S, cwd=REPO)
     lines = schema.read_records(out)
@@ -75,29 +77,18 @@ def test_the_teacher_trains_once_on_every_view_the_student_is_not_judged_on_in_t
         assert teacher["overrides"]["pipeline.datamanager.dataparser.split.world_views"] == plain["split"]["train"]
 
 
-def _score(metrics):
-    """The loop's own yardstick (rro.validation_lpips_db = 10), here on the test views: PSNR − 10·LPIPS."""
-    return metrics["psnr"] - 10.0 * metrics["lpips"]
-
-
-def _metric(record, key):
-    return _score(record["metrics"]) if key == "score" else record["metrics"][key]
-
-
 def _mean_delta(table, key):
     """The teacher-fed rows minus their plain twins (same seed), averaged over SEEDS."""
     rows = table["records"]
-    deltas = [_metric(rows["dualdiff3d-teacher", s], key) - _metric(rows["dualdiff3d-plain", s], key) for s in SEEDS]
+    deltas = [rows["dualdiff3d-teacher", s]["metrics"][key] - rows["dualdiff3d-plain", s]["metrics"][key] for s in SEEDS]
     return sum(deltas) / len(deltas)
 
 
 def test_teacher_fed_runs_end_above_their_plain_twins(table):
-    """Above = a higher PSNR − 10·LPIPS on the test views (the loop's own yardstick), with LPIPS lower, on average over
-    three seeds. A seed whose loop the guard reverted counts with Δ 0. PSNR is *not* raised at this size: 16 pseudo-views
-    of a 27–30 dB teacher in 80 iterations buy sharpness, not PSNR (docs/experiments/2026-12-21-teacher-test-regime.md;
-    with 240 iterations, 120 of them plain, plain reached ~19 dB and the guard kept the plain twin on every seed:
-    docs/experiments/2026-12-24-teacher-test-seeds.md). The PSNR bound keeps that cost from growing unseen; raising
-    PSNR is issue 21's open target."""
+    """Above = a higher PSNR on the test views with LPIPS lower, on average over three seeds. A seed whose loop the
+    guard reverted counts with Δ 0. With 160 iterations (80 plain) the same teacher bought LPIPS but no PSNR (test
+    views +0.004 dB), and the guard, which now asks for a 0.1 dB validation gain, kept the plain twin on every seed;
+    with 240 (80 plain) the loop has the iterations to turn pseudo-views into PSNR."""
     rows = table["records"]
     for seed in SEEDS:
         fed = rows["dualdiff3d-teacher", seed]
@@ -106,9 +97,8 @@ def test_teacher_fed_runs_end_above_their_plain_twins(table):
         assert info["corruption"] == "none" and len(info["candidates"]) == fed["accepted_views"] + fed["rejected_views"]
         assert all(c["refined_psnr"] is not None for c in info["candidates"])  # the teacher scored every candidate
     per_seed = {s: (rows["dualdiff3d-teacher", s]["metrics"], rows["dualdiff3d-plain", s]["metrics"]) for s in SEEDS}
-    assert _mean_delta(table, "score") > SCORE_MARGIN, per_seed
+    assert _mean_delta(table, "psnr") > PSNR_MARGIN_DB, per_seed
     assert _mean_delta(table, "lpips") < -LPIPS_MARGIN, per_seed
-    assert _mean_delta(table, "psnr") > -PSNR_COST_DB, per_seed
 
 
 def test_a_strongly_corrupted_teacher_is_refused_and_the_run_is_the_plain_run(table):
