@@ -356,9 +356,14 @@ def test_the_plain_twin_wins_unless_the_rro_result_scores_higher_gains_psnr_and_
     # A negative margin is the PSNR loss allowed: -0.1 lets -0.075 dB through when LPIPS pays for it.
     lenient = _loop(_model(), final_guard_min_psnr_gain_db=-0.1)
     assert not lenient.prefers_plain_twin(score(17.480, 0.3133), twin)
+    assert lenient.prefers_plain_twin(score(17.480, 0.3613), twin)  # within the margin but a lower score
+    assert lenient.prefers_plain_twin({"psnr": 21.95, "lpips": nan, "score": 21.95},
+                                      {"psnr": 22.0, "lpips": nan, "score": 22.0})  # no LPIPS to pay for a loss
+    assert prefers({"psnr": nan, "lpips": 0.3, "score": nan}, twin)  # a NaN keeps the twin
     assert lenient.twin_rule().endswith("PSNR at most 0.1 dB lower and LPIPS at most 0.01 higher")
     assert "PSNR at least 0.1 dB higher" in _loop(_model()).twin_rule()
     with pytest.raises(RROConfigError, match="final_guard_max_lpips_loss"):
         RROConfig(final_guard_max_lpips_loss=-0.01)
-    with pytest.raises(RROConfigError, match="final_guard_min_psnr_gain_db"):
-        RROConfig(final_guard_min_psnr_gain_db=float("nan"))
+    for bad in (float("nan"), -math.inf, True):
+        with pytest.raises(RROConfigError, match="final_guard_min_psnr_gain_db"):
+            RROConfig(final_guard_min_psnr_gain_db=bad)

@@ -37,7 +37,8 @@ TINY = ["--downscale-factor", "1", "--set", "pipeline.model.rasterizer_backend=t
 SEEDS = [0, 1, 2]
 """A perfect teacher's gain at this size is of the order of what a change of machine does to one seed (plain fern at
 the CPU scale: 23.98 dB on an AVX-512 VM, 24.29 on an AVX2 one, same commands), so the claims below are means over
-three seeds, each margin about half its measured mean (docs/experiments/2026-12-25-guard-margin.md)."""
+three seeds: the PSNR margin is about half its measured mean, the LPIPS one only asks for the sign
+(docs/experiments/2026-12-25-guard-margin.md)."""
 PSNR_MARGIN_DB = 0.3
 """The teacher-fed rows' PSNR must beat their plain twins' by this much on average (measured 2026-12-25 on the AVX2
 dev VM, the guard asking for a 0.1 dB validation gain: +0.64; per seed +0.54, +0.55, +0.84, each the RRO result)."""

@@ -164,14 +164,14 @@ class RROConfig:
     """After the final guard, when any pseudo-view was accepted: train the plain continuation of the RRO phase's
     start as well (real views only, the same random stream and image order: exactly the dualdiff3d-plain run of this
     seed; with validation_views=leave-one-out, that run minus the withheld view), validate both, and keep the RRO
-    result only if its score is higher and it passes the two bounds below (else the twin). Needs
+    result only if its score is higher and it passes the PSNR margin and the LPIPS bound below (else the twin). Needs
     final_guard. Without it the guard compares with scenes of this run only, and the
     plain phase's end is a weak stand-in for plain 3DGS trained to the end (measured on fern at the CPU scale:
     validation LPIPS 0.476 at the plain phase's end, 0.338 for plain 3DGS at the last iteration). Costs the RRO
     phase's iterations once more. Not in the paper."""
     final_guard_min_psnr_gain_db: float = 0.1
     """The plain twin's rule: the RRO result must validate at least this much above its twin in PSNR (dB), however
-    much better its LPIPS (negative: the loss it may have). A margin, not a bound at 0, because a few validation views
+    much better its LPIPS (negative: the loss it may have where LPIPS is measured and pays for it). A margin, not a bound at 0, because a few validation views
     cannot resolve smaller differences: at the CPU scale (fern and flower, 3 views, 2 validation views) runs that
     validated 0.01 to 0.08 dB above their twin ended 0.09 to 0.13 dB below it on the test views, and the issue-21
     promise (never below plain by more than 0.1 dB) held only from this margin on; teacher-fed runs at 504x378
@@ -204,7 +204,8 @@ class RROConfig:
             raise RROConfigError(f"rro.refine_batch_size must be >= 1, got {self.refine_batch_size}")
         for name, low in (("final_guard_min_psnr_gain_db", -math.inf), ("final_guard_max_lpips_loss", 0.0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value < math.inf:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value)
+                                                                                     and value >= low):
                 raise RROConfigError(f"rro.{name} must be a finite number{' >= 0' if low == 0 else ''}, got {value!r}")
         if self.validation_lpips_db < 0:
             raise RROConfigError(f"rro.validation_lpips_db must be >= 0, got {self.validation_lpips_db}")

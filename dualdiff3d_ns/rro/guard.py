@@ -189,21 +189,25 @@ class RollbackGuard:
         **and** its LPIPS at most rro.final_guard_max_lpips_loss higher. The score alone let a PSNR loss through
         whenever LPIPS fell by a tenth as much, and a PSNR gain within what a few validation views can resolve ended
         below plain on the test views; so each number has its own condition. Where LPIPS was not measured (views too
-        small, or rro.validation_lpips_db = 0), PSNR and the score (then PSNR) decide."""
+        small, or rro.validation_lpips_db = 0) the score is PSNR: the PSNR must then be higher by the margin, and by
+        something even when the margin is negative. A NaN anywhere keeps the twin."""
         config = self.config
-        if twin["score"] >= rro["score"] or rro["psnr"] - twin["psnr"] < config.final_guard_min_psnr_gain_db:
+        gain = rro["psnr"] - twin["psnr"]
+        if not (rro["score"] > twin["score"] and gain >= config.final_guard_min_psnr_gain_db):
             return True
         lpips_rro, lpips_twin = rro.get("lpips", float("nan")), twin.get("lpips", float("nan"))
-        measured = lpips_rro == lpips_rro and lpips_twin == lpips_twin  # NaN: not measured
-        return measured and lpips_rro - lpips_twin > config.final_guard_max_lpips_loss
+        if not (lpips_rro == lpips_rro and lpips_twin == lpips_twin):  # NaN: not measured
+            return False  # the score, i.e. PSNR, was higher by the margin (and by something)
+        return not lpips_rro - lpips_twin <= config.final_guard_max_lpips_loss
 
     def twin_rule(self) -> str:
         """`prefers_plain_twin` in words (logged with its decision)."""
         c = self.config
-        gain = c.final_guard_min_psnr_gain_db
-        psnr = (f"PSNR at least {gain:g} dB higher" if gain >= 0 else f"PSNR at most {-gain:g} dB lower")
-        if c.validation_lpips_db <= 0:  # metrics() measures no LPIPS then: the LPIPS bound cannot act
-            return f"RRO kept if its validation {psnr} (LPIPS not measured: rro.validation_lpips_db = 0)"
+        gain = c.final_guard_min_psnr_gain_db + 0.0  # + 0.0: no "-0"
+        if c.validation_lpips_db <= 0:  # metrics() measures no LPIPS then: the score is PSNR
+            psnr = f"is at least {gain:g} dB higher" if gain > 0 else "is higher"
+            return f"RRO kept if its validation PSNR {psnr} (LPIPS not measured: rro.validation_lpips_db = 0)"
+        psnr = f"PSNR at least {gain:g} dB higher" if gain >= 0 else f"PSNR at most {-gain:g} dB lower"
         return (f"RRO kept if its score (PSNR - {c.validation_lpips_db:g}*LPIPS) is higher, {psnr} and LPIPS at most "
                 f"{c.final_guard_max_lpips_loss:g} higher")
 
