@@ -277,3 +277,26 @@ def test_parallel_runs_get_one_share_of_the_cores_each(monkeypatch):
     assert supervise.child_env(jobs=2)["OMP_NUM_THREADS"] == "4" and "OMP_NUM_THREADS" not in supervise.child_env(jobs=1)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     assert supervise.child_env(jobs=2)["OMP_NUM_THREADS"] == "3"  # the user's setting wins
+
+
+def test_a_teacher_fed_row_with_other_settings_gets_its_own_spec_and_quality_log(tmp_path, configs):
+    """Two harnesses on one runs folder, the same teacher, the same row but another --set: each row reads its own spec
+    (and writes its own quality log beside it), while the shared teacher run keeps one id."""
+    scene = _scene(tmp_path, "fern")
+    np.save(scene / "poses_bounds.npy", np.zeros((20, 17)))  # the teacher's split counts the scene's images
+    cache = dict(configs)
+    row = plan.Run(scene, 3, schema.TEACHER_PREFIX, 0)
+    weights = f"{schema.RRO}.refiner_weights"
+    default = plan.plan_run(row, _settings(tmp_path, schedule=plan.Schedule(600)), cache)
+    again = plan.plan_run(row, _settings(tmp_path, schedule=plan.Schedule(600)), cache)
+    ratio = _settings(tmp_path, schedule=plan.Schedule(600), common={f"{schema.RRO}.real_view_ratio": 0.3})
+    other = plan.plan_run(row, ratio, cache)
+    assert default.overrides[weights] == again.overrides[weights] and default.config_hash == again.config_hash
+    assert default.overrides[weights] != other.overrides[weights] and default.config_hash != other.config_hash
+    teachers = [plan.plan_run(plan.Run(scene, 3, schema.TEACHER, 0), s, cache)
+                for s in (_settings(tmp_path, schedule=plan.Schedule(600)), ratio)]
+    assert teachers[0].config_hash == teachers[1].config_hash  # one teacher serves both rows
+    for p in (default, other):
+        spec = Path(p.overrides[weights])
+        assert spec.parent == (tmp_path / "runs" / "teacher_specs").resolve()
+        assert spec.name.startswith(f"{p.run.run_id}-{teachers[0].config_hash}-") and spec.suffix == ".json"

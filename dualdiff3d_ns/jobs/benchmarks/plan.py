@@ -361,10 +361,13 @@ def teacher_schedule(config: Any, schedule: Schedule, overrides: Mapping[str, An
     return out
 
 
-def teacher_spec_path(run: Run, teacher: "PlannedRun", settings: Settings) -> Path:
-    """Where the teacher spec of a teacher-fed run is written (its quality log beside it); named by the teacher's
-    config hash too, so that another teacher makes another row."""
-    return (settings.runs_dir / "teacher_specs" / f"{run.run_id}-{teacher.config_hash}.json").resolve()
+def teacher_spec_path(run: Run, teacher: "PlannedRun", overrides: Mapping[str, Any], settings: Settings) -> Path:
+    """Where the teacher spec of a teacher-fed run is written (its quality log beside it). Named by the teacher's
+    config hash and by the row's own overrides (all but this path), so that another teacher, or the same row with
+    other settings (a second harness with another --set on the same runs folder), writes its own spec and log."""
+    rest = {k: v for k, v in overrides.items() if k != f"{RRO}.refiner_weights"}
+    row = hashlib.sha1(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return (settings.runs_dir / "teacher_specs" / f"{run.run_id}-{teacher.config_hash}-{row}.json").resolve()
 
 
 def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> PlannedRun:
@@ -376,9 +379,10 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     overrides: Dict[str, Any] = dict(method.overrides)
     overrides.update(settings.schedule.overrides(config))
     overrides[f"{DATAPARSER}.split.num_train_views"] = run.views
+    teacher = None
     if teacher_row(run.method) is not None:
         teacher = plan_run(Run(run.scene, run.views, TEACHER, run.seed), settings, config_cache)
-        overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, teacher, settings))
+        overrides[f"{RRO}.refiner_weights"] = None  # the spec's path, once every other override is known (below)
     overrides["machine.seed"] = run.seed
     if has_rro:
         overrides[f"{RRO}.seed"] = run.seed
@@ -392,6 +396,8 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
     if run.method == TEACHER:  # after --set: the teacher's own split, length and densification window win
         overrides.update(teacher_split(run, overrides))
         overrides.update(teacher_schedule(config, settings.schedule, overrides))
+    if teacher is not None:
+        overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, teacher, overrides, settings))
     for dotted in overrides:
         if not has_field(config, dotted):
             hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
