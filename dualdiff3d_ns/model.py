@@ -32,7 +32,7 @@ from nerfstudio.utils.colors import get_color
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from dualdiff3d_ns.data.sparse_split import SPLIT_VIEWS_KEY
-from dualdiff3d_ns.data.triangulate import TriangulationConfig, triangulate_views
+from dualdiff3d_ns.data.triangulate import TriangulationConfig, kept_subset, triangulate_views
 from dualdiff3d_ns.errors import DualDiff3DError
 from dualdiff3d_ns.gaussian_optimizers import rebind_optimizers
 from dualdiff3d_ns.perceptual import ensure_backbone
@@ -228,9 +228,8 @@ class DualDiff3DModel(SplatfactoModel):
         total = self.config.num_random
         xyz = torch.from_numpy(found.xyz).float()
         rgb = torch.from_numpy(found.rgb).float() / 255.0
-        if len(xyz) > total:  # the same subset for every seed: a scene's initial points do not vary by seed
-            generator = torch.Generator().manual_seed(0)
-            keep = torch.randperm(len(xyz), generator=generator)[:total]
+        keep = kept_subset(len(xyz), total)
+        if keep is not None:
             xyz, rgb = xyz[keep], rgb[keep]
         fill = total - len(xyz)
         if fill > 0:

@@ -4,6 +4,8 @@ the cache; a scene without texture falls back to random points."""
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -130,8 +132,17 @@ def test_the_second_run_reads_the_cache(tmp_path, monkeypatch):
     assert second.record["cache"] == "hit"
     np.testing.assert_array_equal(second.xyz, first.xyz)
     np.testing.assert_array_equal(second.rgb, first.rgb)
-    # Another setting is another cache entry.
+    # The same images elsewhere (another folder, other file times: a scene copied to another machine) are the same
+    # entry; an image whose content changed is not.
+    moved = tmp_path / "moved"
+    shutil.copytree(tmp_path / "views", moved)
+    copied = SplitViews(image_filenames=[moved / Path(f).name for f in views.image_filenames], cameras=views.cameras)
+    os.utime(copied.image_filenames[0], ns=(1, 1))
+    assert triangulate_views(copied, config).record["cache"] == "hit"
     monkeypatch.undo()
+    Image.fromarray(255 - np.asarray(Image.open(copied.image_filenames[0]))).save(copied.image_filenames[0])
+    assert triangulate_views(copied, config).record["cache"] == "miss"
+    # Another setting is another cache entry.
     other = triangulate_views(views, TriangulationConfig(cache_dir=tmp_path / "cache", max_reprojection_px=1.0))
     assert other.record["cache"] == "miss"
 

@@ -41,11 +41,12 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from dualdiff3d_ns.data.errors import DataError
 from dualdiff3d_ns.data.sparse_split import SplitViews
 
-__all__ = ["TriangulationConfig", "TriangulatedPoints", "triangulate_views", "colmap_cam_from_world", "TriangulationError"]
+__all__ = ["TriangulationConfig", "TriangulatedPoints", "triangulate_views", "colmap_cam_from_world", "TriangulationError",
+           "kept_subset"]
 
 OPENGL_TO_COLMAP = np.diag([1.0, -1.0, -1.0])
 """Camera axes: nerfstudio's (OpenGL: x right, y up, looking down -z) to COLMAP's (x right, y down, looking down +z)."""
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 """Part of every cache key: bump it when what a setting computes changes."""
 MATCH_CHUNK = 1024
 """Features of one view matched at a time (a [1024, N] float32 distance block)."""
@@ -453,13 +454,21 @@ def _cache_key(views: SplitViews, config: TriangulationConfig) -> str:
     settings = {k: v for k, v in dataclasses.asdict(config).items() if k != "cache_dir"}
     parts = [f"v{CACHE_VERSION}", json.dumps(settings, sort_keys=True, default=str)]
     parts.append(f"background {None if views.alpha_color is None else views.alpha_color.tolist()}")
-    for path in views.read_filenames:
-        st = Path(path).stat()
-        parts.append(f"{Path(path).resolve()}:{st.st_size}:{st.st_mtime_ns}")
+    for path in views.read_filenames:  # by content, not by place or file time: a copied scene reads the same entry
+        parts.append(f"{Path(path).name}:{hashlib.sha1(Path(path).read_bytes()).hexdigest()}")
     cams = views.cameras
     for name in ("camera_to_worlds", "fx", "fy", "cx", "cy", "width", "height", "camera_type"):
         parts.append(np.round(getattr(cams, name).detach().cpu().double().numpy(), 6).tobytes().hex())
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
+
+
+def kept_subset(found: int, keep: int) -> Optional[torch.Tensor]:
+    """Which of `found` points a model that keeps `keep` of them uses (None: all): a seeded random subset, the same for
+    every seed, since a scene's initial points do not vary by seed. benchmarks/device_init_cache.py cuts cache entries
+    to it, so that a machine without pycolmap reads the very points the model would keep."""
+    if found <= keep:
+        return None
+    return torch.randperm(found, generator=torch.Generator().manual_seed(0))[:keep]
 
 
 def default_cache_dir() -> Path:

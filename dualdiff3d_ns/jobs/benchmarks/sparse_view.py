@@ -32,13 +32,13 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from dualdiff3d_ns.config_fields import RRO
 from dualdiff3d_ns.errors import DualDiff3DError, report_error
 
 from .bundle import write_bundle
-from .plan import DEFAULT_RUNS_DIR, Schedule, Settings, find_scenes, matrix
+from .plan import DEFAULT_RUNS_DIR, Run, Schedule, Settings, find_scenes, matrix
 from .report import summary_table
 from .scales import SCALES
 from .schema import ABLATION, ABLATION_VIEWS, MAIN_METHODS, METHODS, PAPER_VIEWS, BenchmarkError
@@ -102,42 +102,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def plan_from_args(args: argparse.Namespace, start: float) -> Tuple[List[Run], Settings]:
+    """The runs and settings a parsed command line asks for (also used by benchmarks/device_init_cache.py)."""
+    data_root = args.data_root
+    if data_root is None and DEFAULT_DATA_ROOT.is_dir():
+        data_root = DEFAULT_DATA_ROOT
+    scale = SCALES[args.scale]
+    scenes = find_scenes(data_root, args.scene, args.scene_names or scale.scene_names)
+    if args.ablation:
+        methods = args.methods or [v.preset for v in ABLATION]
+        views = args.views or [ABLATION_VIEWS]
+    else:
+        methods = args.methods or list(scale.methods)
+        views = args.views or list(scale.views)
+    jobs = args.jobs if args.jobs is not None else scale.jobs
+    if jobs < 1:
+        raise BenchmarkError(f"--jobs must be >= 1, got {jobs}")
+    settings = Settings(
+        out=args.out,
+        runs_dir=args.runs_dir,
+        schedule=Schedule(args.iters if args.iters is not None else scale.iterations, args.plain_iters,
+                          args.refine_every, args.validate_every),
+        common={**scale.common, **_parse_set(args.common)},
+        refiner_weights=args.refiner_weights if args.refiner_weights is not None else scale.refiner_weights,
+        downscale_factor=args.downscale_factor if args.downscale_factor is not None else scale.downscale_factor,
+        jobs=jobs,
+        scale=args.scale,
+        grid_view=args.grid_view,
+        image_width=args.image_width,
+        deadline=None if args.deadline_minutes is None else start + 60 * args.deadline_minutes,
+        git_commit=args.git_commit,
+        dry_run=args.dry_run,
+    )
+    seeds = args.seeds if args.seeds is not None else [0]
+    runs = matrix(scenes, views, methods, seeds, None if args.seeds is not None else scale.seeds_of)
+    return runs, settings
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     start = time.time()
     args = build_parser().parse_args(argv)
     try:
-        data_root = args.data_root
-        if data_root is None and DEFAULT_DATA_ROOT.is_dir():
-            data_root = DEFAULT_DATA_ROOT
-        scale = SCALES[args.scale]
-        scenes = find_scenes(data_root, args.scene, args.scene_names or scale.scene_names)
-        if args.ablation:
-            methods = args.methods or [v.preset for v in ABLATION]
-            views = args.views or [ABLATION_VIEWS]
-        else:
-            methods = args.methods or list(scale.methods)
-            views = args.views or list(scale.views)
-        jobs = args.jobs if args.jobs is not None else scale.jobs
-        if jobs < 1:
-            raise BenchmarkError(f"--jobs must be >= 1, got {jobs}")
-        settings = Settings(
-            out=args.out,
-            runs_dir=args.runs_dir,
-            schedule=Schedule(args.iters if args.iters is not None else scale.iterations, args.plain_iters,
-                              args.refine_every, args.validate_every),
-            common={**scale.common, **_parse_set(args.common)},
-            refiner_weights=args.refiner_weights if args.refiner_weights is not None else scale.refiner_weights,
-            downscale_factor=args.downscale_factor if args.downscale_factor is not None else scale.downscale_factor,
-            jobs=jobs,
-            scale=args.scale,
-            grid_view=args.grid_view,
-            image_width=args.image_width,
-            deadline=None if args.deadline_minutes is None else start + 60 * args.deadline_minutes,
-            git_commit=args.git_commit,
-            dry_run=args.dry_run,
-        )
-        seeds = args.seeds if args.seeds is not None else [0]
-        runs = matrix(scenes, views, methods, seeds, None if args.seeds is not None else scale.seeds_of)
+        runs, settings = plan_from_args(args, start)
         new, errors, out_of_time = run_matrix(runs, settings)
     except DualDiff3DError as err:
         return report_error(err, "dualdiff3d-sparse-view")

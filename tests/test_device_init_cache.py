@@ -1,0 +1,58 @@
+"""benchmarks/device_init_cache.py: triangulated points computed here travel to a machine without pycolmap as cache
+entries cut to the points the model keeps, and a run of the same views there reads them (by content, elsewhere)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import device_init_cache as dic
+from dualdiff3d_ns.jobs.benchmarks import plan
+from dualdiff3d_ns.data.triangulate import kept_subset
+
+KEEP = 300
+
+
+def _harness_args(data_root: Path, out: Path) -> list:
+    return ["--scale", "cpu", "--data-root", str(data_root), "--scene-names", data_root.joinpath("sample").name,
+            "--views", "3", "--seeds", "0", "1", "--methods", "dualdiff3d-plain", "dualdiff3d-teacher",
+            "--downscale-factor", "1", "--set", f"pipeline.model.num_random={KEEP}", "--out", str(out)]
+
+
+def test_the_cut_entries_hold_the_points_the_model_keeps_and_are_read_by_content(sample_scene, tmp_path):
+    root = tmp_path / "scenes"
+    shutil.copytree(sample_scene, root / "sample")
+    args = _harness_args(root, tmp_path / "unused.jsonl")
+    todo, _ = dic.triangulating_runs(args)
+    # the student's 3 views (both seeds and both rows share them) and the teacher's: two sets of views to triangulate
+    assert sorted(p.run.method for p, _ in todo) == ["dualdiff3d-plain", "teacher"] and {k for _, k in todo} == {KEEP}
+    out, work = tmp_path / "cut", tmp_path / "work"
+    assert dic.main(["--out", str(out), "--work", str(work), "--", *args]) == 0
+    full = sorted((work / "full").glob("*/*.npz"), key=lambda f: f.name)
+    cut = sorted(out.glob("*.npz"))
+    assert [p.name for p in cut] == [p.name for p in full] and len(cut) == 2
+    for whole, small in zip(full, cut):
+        with np.load(whole) as a, np.load(small) as b:
+            keep = kept_subset(len(a["xyz"]), KEEP)
+            assert keep is not None and len(b["xyz"]) == KEEP  # the scene gives more points than the model keeps
+            np.testing.assert_array_equal(b["xyz"], a["xyz"][keep.numpy()])
+            np.testing.assert_array_equal(b["rgb"], a["rgb"][keep.numpy()])
+            assert kept_subset(len(b["xyz"]), KEEP) is None  # the model there uses the cut entry as it is
+    # A run of the same harness command on a copy of the scene elsewhere (the device's data path), pointed at the cut
+    # entries, reads them: nothing is triangulated (there pycolmap would be missing) and no entry is added.
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(root / "sample", moved / "sample")
+    (p, _), = [t for t in dic.triangulating_runs(_harness_args(moved, tmp_path / "u.jsonl"))[0]
+               if t[0].run.method == "teacher"]
+    settings = dic.triangulating_runs(_harness_args(moved, tmp_path / "u.jsonl"))[1]
+    cmd = plan.train_command(dic.one_iteration(p, out), dataclasses.replace(settings, runs_dir=tmp_path / "runs"))
+    done = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, COLUMNS="400"))
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    log = done.stdout + done.stderr
+    assert "points from the cache" in log and "reading" not in log.split("points from the cache")[0][-300:]
+    assert sorted(out.glob("*.npz")) == cut
