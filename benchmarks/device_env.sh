@@ -10,8 +10,8 @@ ls .whl/dualdiff3d_ns-*.whl >/dev/null 2>&1 || python3 -m pip install -q --no-in
 STUB=""
 if ! PYTHONPATH=/tmp/site python3 -c "import pycolmap" 2>/dev/null; then
   mkdir -p /tmp/stub/pycolmap && STUB=:/tmp/stub
-  printf '%s\n' 'def __getattr__(name):' \
-    '    raise ImportError("pycolmap is not installed on this machine: carry the triangulation cache of these views '\
+  printf '%s\n' 'class Missing(ImportError, AttributeError): pass' 'def __getattr__(name):' \
+    '    raise Missing("pycolmap is not installed on this machine: carry the triangulation cache of these views '\
 '(benchmarks/device_init_cache.py) and pass --set pipeline.model.triangulation.cache_dir=DIR")' > /tmp/stub/pycolmap/__init__.py
 fi
 export PYTHONPATH=$PWD:/tmp/site$STUB PATH=/tmp/site/bin:$PATH TORCH_HOME=$PWD/.whl/torch_home \

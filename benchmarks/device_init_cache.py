@@ -13,38 +13,52 @@ cache entry cut to the points the model keeps (``pipeline.model.num_random``; th
     python3 -m dualdiff3d_ns.jobs.benchmarks.sparse_view <the same arguments> \\
         --set pipeline.model.triangulation.cache_dir=$PWD/.whl/init_cache
 
-A cut entry holds exactly the points the model keeps, so a run there starts from the same points as here. What it
-does not carry: a run of the same views with a larger ``num_random`` (it would read the cut entry and keep fewer).
+A cut entry holds exactly the points the model keeps, so a run there starts from the same points as here. It serves
+that ``num_random`` only: a run of the same views with another one would read the entry and start from other points
+(fewer, or another subset), so each entry records the count it was cut to (``cut_to``) and the tool refuses to
+overwrite an entry cut to another count.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
-import os
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from dualdiff3d_ns.config_fields import RRO, get_field
+from dualdiff3d_ns.config_fields import RRO, get_field, set_field
 from dualdiff3d_ns.data.triangulate import kept_subset
-from dualdiff3d_ns.jobs.benchmarks.plan import DATAPARSER, PlannedRun, Settings, plan_run, teacher_runs, train_command
-from dualdiff3d_ns.jobs.benchmarks.schema import INIT, TRIANGULATION
+from dualdiff3d_ns.errors import DualDiff3DError, report_error
+from dualdiff3d_ns.jobs.benchmarks.plan import (
+    DATAPARSER,
+    PlannedRun,
+    Settings,
+    check_common_overrides,
+    plan_run,
+    teacher_runs,
+    train_command,
+)
+from dualdiff3d_ns.jobs.benchmarks.schema import INIT, NUM_RANDOM, RASTERIZER, TRIANGULATION, BenchmarkError
 from dualdiff3d_ns.jobs.benchmarks.sparse_view import build_parser, plan_from_args
 
-NUM_RANDOM = "pipeline.model.num_random"
 
-
-def _views_key(p: PlannedRun) -> Tuple[str, str]:
-    """What decides a run's triangulated points: its scene, its split and downscale, the triangulation settings."""
-    fields = {k: v for k, v in p.overrides.items() if k.startswith(DATAPARSER) or k.startswith(TRIANGULATION)}
-    return str(p.run.scene), json.dumps(fields, sort_keys=True, default=str)
+def _views_key(p: PlannedRun, config: Any) -> Tuple[str, str]:
+    """What decides a run's triangulated points: its scene, and its dataparser and triangulation settings as the run
+    resolves them (the method's or preset's own values with the harness's overrides on top)."""
+    resolved = copy.deepcopy(config)
+    for dotted, value in p.overrides.items():
+        if dotted.startswith(DATAPARSER + ".") or dotted.startswith(TRIANGULATION + "."):
+            set_field(resolved, dotted, value)
+    return str(p.run.scene), repr((get_field(resolved, DATAPARSER), get_field(resolved, TRIANGULATION)))
 
 
 def triangulating_runs(harness_args: Sequence[str]) -> Tuple[List[Tuple[PlannedRun, int]], Settings]:
@@ -54,6 +68,7 @@ def triangulating_runs(harness_args: Sequence[str]) -> Tuple[List[Tuple[PlannedR
     runs, settings = plan_from_args(args, time.time())
     configs: Dict[str, object] = {}
     planned = [plan_run(r, settings, configs) for r in runs]
+    check_common_overrides(settings.common, configs)  # a mistyped --set fails here, not on the GPU machine
     planned += list(teacher_runs(planned, settings, configs).values())
     chosen: Dict[Tuple[str, str], Tuple[PlannedRun, int]] = {}
     for p in planned:
@@ -61,10 +76,10 @@ def triangulating_runs(harness_args: Sequence[str]) -> Tuple[List[Tuple[PlannedR
         if p.overrides.get(INIT, get_field(config, INIT, None)) != "triangulated":
             continue
         keep = int(p.overrides.get(NUM_RANDOM, get_field(config, NUM_RANDOM)))
-        key = _views_key(p)
+        key = _views_key(p, config)
         if key in chosen and chosen[key][1] != keep:
-            raise SystemExit(f"device_init_cache: runs of the same views keep {chosen[key][1]} and {keep} points; "
-                             "one cut entry cannot serve both (run the tool once per num_random)")
+            raise BenchmarkError(f"runs of the same views keep {chosen[key][1]} and {keep} initial points "
+                                 f"({NUM_RANDOM}); one cut entry serves one count")
         chosen.setdefault(key, (p, keep))
     return list(chosen.values()), settings
 
@@ -72,7 +87,7 @@ def triangulating_runs(harness_args: Sequence[str]) -> Tuple[List[Tuple[PlannedR
 def one_iteration(p: PlannedRun, cache_dir: Path) -> PlannedRun:
     """The run's own command for one CPU iteration that fills the full cache (the RRO loop off: no refiner loads)."""
     overrides = dict(p.overrides, max_num_iterations=1)
-    overrides["pipeline.model.rasterizer_backend"] = "torch"
+    overrides[RASTERIZER] = "torch"
     overrides[f"{TRIANGULATION}.cache_dir"] = str(cache_dir)
     if any(k.startswith(RRO + ".") for k in overrides):
         overrides = {k: v for k, v in overrides.items() if not k.startswith(RRO + ".")}
@@ -82,13 +97,18 @@ def one_iteration(p: PlannedRun, cache_dir: Path) -> PlannedRun:
 
 def cut(entry: Path, keep: int, out_dir: Path) -> Path:
     """The cache entry with only the points a model keeping `keep` uses, in the order it uses them."""
+    out = out_dir / entry.name
+    if out.is_file():
+        with np.load(out, allow_pickle=False) as data:
+            before = json.loads(str(data["record"])).get("cut_to")
+        if before != keep:
+            raise BenchmarkError(f"{out} was cut to {before} points, these runs keep {keep}: use another --out")
     with np.load(entry, allow_pickle=False) as data:
         xyz, rgb, record = data["xyz"], data["rgb"], json.loads(str(data["record"]))
     subset = kept_subset(len(xyz), keep)
     if subset is not None:
         xyz, rgb = xyz[subset.numpy()], rgb[subset.numpy()]
-        record["cut_from"] = int(record["points"])
-    out = out_dir / entry.name
+    record["cut_to"] = keep
     np.savez(out, xyz=xyz, rgb=rgb, record=json.dumps(record))
     return out
 
@@ -103,28 +123,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="folder of cut cache entries (carried to the device)")
     parser.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temporary one)")
     ours = parser.parse_args(argv[:split])
-    todo, settings = triangulating_runs(argv[split + 1:])
-    ours.out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        work = ours.work or Path(tmp)
-        for i, (p, keep) in enumerate(todo, start=1):
-            full = work / "full" / str(i)  # a fresh cache per run: its one entry is the points of that run's views
-            full.mkdir(parents=True, exist_ok=True)
-            before = set(full.glob("*.npz"))
-            start = time.time()
-            cmd = train_command(one_iteration(p, full), dataclasses.replace(settings, runs_dir=work / "runs"))
-            log = work / f"{p.run.run_id}.log"
-            with open(log, "w") as f:
-                rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=dict(os.environ)).returncode
-            new = sorted(set(full.glob("*.npz")) - before)
-            if rc != 0 or not new:
-                tail = log.read_text()[-1500:]
-                print(f"[init-cache] {p.run.run_id}: exit {rc}, no new cache entry; log {log}:\n{tail}", flush=True)
-                return 1
-            for entry in new:
-                out = cut(entry, keep, ours.out)
+    try:
+        todo, settings = triangulating_runs(argv[split + 1:])
+        if not todo:
+            print("[init-cache] no run of this command starts from triangulated points: nothing to do", flush=True)
+            return 0
+        ours.out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            work = ours.work or Path(tmp)
+            for i, (p, keep) in enumerate(todo, start=1):
+                full = work / "full" / str(i)  # a fresh cache per run: its one entry holds that run's views' points
+                shutil.rmtree(full, ignore_errors=True)
+                full.mkdir(parents=True)
+                start = time.time()
+                cmd = train_command(one_iteration(p, full), dataclasses.replace(settings, runs_dir=work / "runs"))
+                log = work / f"{p.run.run_id}.log"
+                with open(log, "w") as f:
+                    rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+                new = sorted(full.glob("*.npz"))
+                if rc != 0 or len(new) != 1:
+                    what = f"exit {rc}" if rc != 0 else f"{len(new)} cache entries instead of 1"
+                    print(f"[init-cache] {p.run.run_id}: {what}; log {log}:\n{log.read_text()[-1500:]}", flush=True)
+                    return 1
+                out = cut(new[0], keep, ours.out)
                 print(f"[init-cache] {i}/{len(todo)} {p.run.run_id}: {out} ({keep} points kept, "
                       f"{time.time() - start:.0f} s)", flush=True)
+    except DualDiff3DError as err:
+        return report_error(err, "device_init_cache.py")
     return 0
 
 

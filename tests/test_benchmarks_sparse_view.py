@@ -296,6 +296,9 @@ def test_a_teacher_fed_row_with_other_settings_gets_its_own_spec_and_quality_log
     teachers = [plan.plan_run(plan.Run(scene, 3, schema.TEACHER, 0), s, cache)
                 for s in (_settings(tmp_path, schedule=plan.Schedule(600)), ratio)]
     assert teachers[0].config_hash == teachers[1].config_hash  # one teacher serves both rows
+    # --set cannot point a teacher-fed row's refiner elsewhere: it reads its spec there (--refiner-weights is the way)
+    with pytest.raises(schema.BenchmarkError, match="--refiner-weights"):
+        plan.plan_run(row, _settings(tmp_path, schedule=plan.Schedule(600), common={weights: "x.pkl"}), cache)
     for p in (default, other):
         spec = Path(p.overrides[weights])
         assert spec.parent == (tmp_path / "runs" / "teacher_specs").resolve()

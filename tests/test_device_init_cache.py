@@ -4,16 +4,18 @@ entries cut to the points the model keeps, and a run of the same views there rea
 from __future__ import annotations
 
 import dataclasses
-import os
+import json
 import shutil
 import subprocess
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from benchmarks import device_init_cache as dic
-from dualdiff3d_ns.jobs.benchmarks import plan
 from dualdiff3d_ns.data.triangulate import kept_subset
+from dualdiff3d_ns.jobs.benchmarks import plan
+from dualdiff3d_ns.jobs.benchmarks.schema import BenchmarkError
 
 KEEP = 300
 
@@ -43,16 +45,18 @@ def test_the_cut_entries_hold_the_points_the_model_keeps_and_are_read_by_content
             np.testing.assert_array_equal(b["xyz"], a["xyz"][keep.numpy()])
             np.testing.assert_array_equal(b["rgb"], a["rgb"][keep.numpy()])
             assert kept_subset(len(b["xyz"]), KEEP) is None  # the model there uses the cut entry as it is
+    # An entry cut for another num_random is not overwritten (it would start those runs from other points).
+    with pytest.raises(BenchmarkError, match=f"cut to {KEEP} points"):
+        dic.cut(full[0], KEEP // 2, out)
     # A run of the same harness command on a copy of the scene elsewhere (the device's data path), pointed at the cut
     # entries, reads them: nothing is triangulated (there pycolmap would be missing) and no entry is added.
     moved = tmp_path / "elsewhere"
     shutil.copytree(root / "sample", moved / "sample")
-    (p, _), = [t for t in dic.triangulating_runs(_harness_args(moved, tmp_path / "u.jsonl"))[0]
-               if t[0].run.method == "teacher"]
-    settings = dic.triangulating_runs(_harness_args(moved, tmp_path / "u.jsonl"))[1]
+    todo, settings = dic.triangulating_runs(_harness_args(moved, tmp_path / "u.jsonl"))
+    (p, _), = [t for t in todo if t[0].run.method == "teacher"]
     cmd = plan.train_command(dic.one_iteration(p, out), dataclasses.replace(settings, runs_dir=tmp_path / "runs"))
-    done = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, COLUMNS="400"))
+    done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    log = done.stdout + done.stderr
-    assert "points from the cache" in log and "reading" not in log.split("points from the cache")[0][-300:]
+    (split,) = (tmp_path / "runs").glob("*/*/*/sparse_split.json")
+    assert json.loads(split.read_text())["initialisation"]["cache"] == "hit"
     assert sorted(out.glob("*.npz")) == cut

@@ -121,7 +121,8 @@ class RROConfig:
     """Share of real views while the pool is in use. nerfstudio trains one image per iteration, so a "batch" is a
     block of d consecutive iterations (ratio = 1 - p/d, d = 5 for 0.6) holding exactly ratio·d real views, the p
     pseudo-views at seeded positions (with rro.mixing "alongside": d real views, and p pseudo-views beside them).
-    Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value."""
+    Not given by the paper; 0.6 is Difix3D's nerfstudio pipeline's value (0.3 transferred more of a perfect teacher's
+    pseudo-views at 504x378; docs/rro.md, "Training on the pool")."""
     mixing: Mixing = "replace"
     """How pseudo-views join training. "replace": a pseudo-view takes the iteration (one image per iteration, as
     nerfstudio trains; real_view_ratio of the iterations train real views). "alongside": every iteration trains its
@@ -171,11 +172,12 @@ class RROConfig:
     phase's iterations once more. Not in the paper."""
     final_guard_min_psnr_gain_db: float = 0.1
     """The plain twin's rule: the RRO result must validate at least this much above its twin in PSNR (dB), however
-    much better its LPIPS (negative: the loss it may have where LPIPS is measured and pays for it). A margin, not a bound at 0, because a few validation views
-    cannot resolve smaller differences: at the CPU scale (fern and flower, 3 views, 2 validation views) runs that
-    validated 0.01 to 0.08 dB above their twin ended 0.09 to 0.13 dB below it on the test views, and the issue-21
-    promise (never below plain by more than 0.1 dB) held only from this margin on; teacher-fed runs at 504x378
-    validated 0.68 to 1.47 dB above theirs (docs/experiments/2026-12-25-guard-margin.md)."""
+    much better its LPIPS (negative: the loss it may have where LPIPS is measured and pays for it). A margin, not a
+    bound at 0, because a few validation views cannot resolve smaller differences: at the CPU scale (fern and flower,
+    3 views, 2 validation views) runs that validated 0.01 to 0.08 dB above their twin ended 0.09 to 0.13 dB below it
+    on the test views, and the issue-21 promise (never below plain by more than 0.1 dB) held only from this margin
+    on; teacher-fed runs at 504x378 validated 0.68 to 2.33 dB above theirs
+    (docs/experiments/2026-12-25-guard-margin.md, 2026-12-25-gpu-teacher-triangulated.md)."""
     final_guard_max_lpips_loss: float = 0.01
     """... and at most this much above it in LPIPS-alex, however much better its PSNR."""
     checkpoint_rollback_state: bool = True

@@ -366,6 +366,7 @@ def teacher_spec_path(run: Run, teacher: "PlannedRun", overrides: Mapping[str, A
     config hash and by the row's own overrides (all but this path), so that another teacher, or the same row with
     other settings (a second harness with another --set on the same runs folder), writes its own spec and log."""
     rest = {k: v for k, v in overrides.items() if k != f"{RRO}.refiner_weights"}
+    rest["--refiner-weights"] = settings.refiner_weights  # the spec holds it (the -refiner row's real refiner)
     row = hashlib.sha1(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()[:8]
     return (settings.runs_dir / "teacher_specs" / f"{run.run_id}-{teacher.config_hash}-{row}.json").resolve()
 
@@ -397,6 +398,9 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
         overrides.update(teacher_split(run, overrides))
         overrides.update(teacher_schedule(config, settings.schedule, overrides))
     if teacher is not None:
+        if f"{RRO}.refiner_weights" in settings.common:
+            raise BenchmarkError(f"--set {RRO}.refiner_weights: a teacher-fed row ({run.method}) reads its teacher "
+                                 "spec there; give the -refiner row's real refiner with --refiner-weights")
         overrides[f"{RRO}.refiner_weights"] = str(teacher_spec_path(run, teacher, overrides, settings))
     for dotted in overrides:
         if not has_field(config, dotted):

@@ -57,6 +57,10 @@ INIT = "pipeline.model.init"
 """The model's initialisation field (random | triangulated | dataparser)."""
 TRIANGULATION = "pipeline.model.triangulation"
 """Where init=triangulated's settings (dualdiff3d_ns.data.triangulate.TriangulationConfig) sit."""
+NUM_RANDOM = "pipeline.model.num_random"
+"""How many initial Gaussians the model starts from (init=triangulated keeps that many of the points it finds)."""
+RASTERIZER = "pipeline.model.rasterizer_backend"
+"""The model's rasterizer (auto | gsplat | torch)."""
 INIT_VARIANTS = {
     "random": {INIT: "random"},
     "sparse": {INIT: "triangulated", f"{TRIANGULATION}.method": "sparse"},
