@@ -293,9 +293,11 @@ def test_a_teacher_fed_row_with_other_settings_gets_its_own_spec_and_quality_log
     other = plan.plan_run(row, ratio, cache)
     assert default.overrides[weights] == again.overrides[weights] and default.config_hash == again.config_hash
     assert default.overrides[weights] != other.overrides[weights] and default.config_hash != other.config_hash
+    carried = _settings(tmp_path, schedule=plan.Schedule(600), common={f"{schema.TRIANGULATION}.cache_dir": "/c"})
+    assert plan.plan_run(row, carried, cache).config_hash == default.config_hash  # a carried init cache: same run
     teachers = [plan.plan_run(plan.Run(scene, 3, schema.TEACHER, 0), s, cache)
-                for s in (_settings(tmp_path, schedule=plan.Schedule(600)), ratio)]
-    assert teachers[0].config_hash == teachers[1].config_hash  # one teacher serves both rows
+                for s in (_settings(tmp_path, schedule=plan.Schedule(600)), ratio, carried)]
+    assert len({t.config_hash for t in teachers}) == 1  # one teacher serves every row
     # --set cannot point a teacher-fed row's refiner elsewhere: it reads its spec there (--refiner-weights is the way)
     with pytest.raises(schema.BenchmarkError, match="--refiner-weights"):
         plan.plan_run(row, _settings(tmp_path, schedule=plan.Schedule(600), common={weights: "x.pkl"}), cache)

@@ -361,11 +361,22 @@ def teacher_schedule(config: Any, schedule: Schedule, overrides: Mapping[str, An
     return out
 
 
+NOT_IDENTITY = (f"{TRIANGULATION}.cache_dir",)
+"""Overrides that change no result and so not a run's id: where init=triangulated caches its points (the cache is
+keyed by content), so that a run reading a carried cache on another machine (benchmarks/device_init_cache.py) keeps
+the id it has here."""
+
+
+def identity_overrides(overrides: Mapping[str, Any]) -> Dict[str, Any]:
+    """The overrides that make a run what it is (all but NOT_IDENTITY)."""
+    return {k: v for k, v in overrides.items() if k not in NOT_IDENTITY}
+
+
 def teacher_spec_path(run: Run, teacher: "PlannedRun", overrides: Mapping[str, Any], settings: Settings) -> Path:
     """Where the teacher spec of a teacher-fed run is written (its quality log beside it). Named by the teacher's
     config hash and by the row's own overrides (all but this path), so that another teacher, or the same row with
     other settings (a second harness with another --set on the same runs folder), writes its own spec and log."""
-    rest = {k: v for k, v in overrides.items() if k != f"{RRO}.refiner_weights"}
+    rest = {k: v for k, v in identity_overrides(overrides).items() if k != f"{RRO}.refiner_weights"}
     rest["--refiner-weights"] = settings.refiner_weights  # the spec holds it (the -refiner row's real refiner)
     row = hashlib.sha1(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()[:8]
     return (settings.runs_dir / "teacher_specs" / f"{run.run_id}-{teacher.config_hash}-{row}.json").resolve()
@@ -406,7 +417,8 @@ def plan_run(run: Run, settings: Settings, config_cache: Dict[str, Any]) -> Plan
         if not has_field(config, dotted):
             hint = " (this build's dualdiff3d has no RRO loop)" if dotted.startswith(RRO + ".") else ""
             raise BenchmarkError(f"method {run.method!r} ({method.base}): no field {dotted!r}{hint}")
-    identity: Dict[str, Any] = {"base": Path(method.base).name, "scene": run.scene_name, "overrides": overrides}
+    identity: Dict[str, Any] = {"base": Path(method.base).name, "scene": run.scene_name,
+                                "overrides": identity_overrides(overrides)}
     # A default that decides what a run is belongs to its identity too: the initialisation (random until issue 22,
     # so random runs keep their earlier ids and a run of the triangulated default is never taken for one of them).
     init = overrides.get(INIT, get_field(config, INIT, None))
