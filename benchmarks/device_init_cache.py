@@ -107,7 +107,8 @@ def cut(entry: Path, keep: int, out_dir: Path) -> Path:
         xyz, rgb, record = data["xyz"], data["rgb"], json.loads(str(data["record"]))
     subset = kept_subset(len(xyz), keep)
     if subset is not None:
-        xyz, rgb = xyz[subset.numpy()], rgb[subset.numpy()]
+        index = subset.numpy()
+        xyz, rgb = xyz[index], rgb[index]
     record["cut_to"] = keep
     np.savez(out, xyz=xyz, rgb=rgb, record=json.dumps(record))
     return out

@@ -403,8 +403,8 @@ class DualDiff3DTrainer(Trainer):
 
     def _plain_twin_guard(self, datamanager: RRODatamanager) -> None:
         """Train the plain continuation from the RRO phase's start, validate it against the RRO result, keep the RRO
-        result only if it passes RollbackGuard.prefers_plain_twin (score, PSNR margin, LPIPS bound); the loop's record, pool and
-        decisions stay those of the RRO phase."""
+        result only if it passes RollbackGuard.prefers_plain_twin (score, PSNR margin, LPIPS bound); the loop's
+        record, pool and decisions stay those of the RRO phase."""
         loop = datamanager.rro_loop
         fork, self._twin_fork = self._twin_fork, None  # the final checkpoint carries no fork
         if (loop is None or not loop.config.final_guard or not loop.config.final_guard_plain_twin
