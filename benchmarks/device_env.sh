@@ -5,14 +5,12 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 # (no wheel of it travels: its 16 MB of weights would push the carry over 64 MiB). The code itself is read from $PWD.
 ls .whl/dualdiff3d_ns-*.whl >/dev/null 2>&1 || python3 -m pip install -q --no-index --no-deps --no-build-isolation \
   --no-compile --target /tmp/site . || return 1
-# pycolmap (38 MB) does not travel: a stand-in lets the package import; init=triangulated then reads the points that
-# benchmarks/device_init_cache.py computed on the dev machine (carried in .whl/init_cache), and a cache miss says so.
+# pycolmap (38 MB) does not travel: a stand-in (benchmarks/pycolmap_standin) lets the package import; init=triangulated
+# then reads the points that benchmarks/device_init_cache.py computed on the dev machine (carried in .whl/init_cache),
+# and a cache miss says so.
 STUB=""
 if ! PYTHONPATH=/tmp/site python3 -c "import pycolmap" 2>/dev/null; then
-  mkdir -p /tmp/stub/pycolmap && STUB=:/tmp/stub
-  printf '%s\n' 'class Missing(ImportError, AttributeError): pass' 'def __getattr__(name):' \
-    '    raise Missing("pycolmap is not installed on this machine: carry the triangulation cache of these views '\
-'(benchmarks/device_init_cache.py) and pass --set pipeline.model.triangulation.cache_dir=DIR")' > /tmp/stub/pycolmap/__init__.py
+  STUB=:$PWD/benchmarks/pycolmap_standin
 fi
 export PYTHONPATH=$PWD:/tmp/site$STUB PATH=/tmp/site/bin:$PATH TORCH_HOME=$PWD/.whl/torch_home \
   TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 PYTHONUNBUFFERED=1

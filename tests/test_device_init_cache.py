@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,8 @@ from dualdiff3d_ns.jobs.benchmarks import plan
 from dualdiff3d_ns.jobs.benchmarks.schema import BenchmarkError
 
 KEEP = 300
+STANDIN = Path(__file__).resolve().parents[1] / "benchmarks" / "pycolmap_standin"
+"""What benchmarks/device_env.sh puts on the path of a machine without pycolmap."""
 
 
 def _harness_args(data_root: Path, out: Path) -> list:
@@ -49,14 +53,32 @@ def test_the_cut_entries_hold_the_points_the_model_keeps_and_are_read_by_content
     with pytest.raises(BenchmarkError, match=f"cut to {KEEP} points"):
         dic.cut(full[0], KEEP // 2, out)
     # A run of the same harness command on a copy of the scene elsewhere (the device's data path), pointed at the cut
-    # entries, reads them: nothing is triangulated (there pycolmap would be missing) and no entry is added.
+    # entries, with the device's pycolmap stand-in in front of the real one, reads them: nothing is triangulated and no
+    # entry is added.
     moved = tmp_path / "elsewhere"
     shutil.copytree(root / "sample", moved / "sample")
     todo, settings = dic.triangulating_runs(_harness_args(moved, tmp_path / "u.jsonl"))
     (p, _), = [t for t in todo if t[0].run.method == "teacher"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(STANDIN), os.environ.get("PYTHONPATH")]))}
     cmd = plan.train_command(dic.one_iteration(p, out), dataclasses.replace(settings, runs_dir=tmp_path / "runs"))
-    done = subprocess.run(cmd, capture_output=True, text=True)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     (split,) = (tmp_path / "runs").glob("*/*/*/sparse_split.json")
     assert json.loads(split.read_text())["initialisation"]["cache"] == "hit"
     assert sorted(out.glob("*.npz")) == cut
+    # Pointed at an empty cache, the same run needs pycolmap and stops with the stand-in's line, which says what to do.
+    cmd = plan.train_command(dic.one_iteration(p, tmp_path / "empty"),
+                             dataclasses.replace(settings, runs_dir=tmp_path / "runs-miss"))
+    missed = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert missed.returncode != 0
+    assert "pycolmap is not installed on this machine: carry the triangulation cache" in missed.stdout + missed.stderr
+
+
+def test_the_pycolmap_stand_in_is_an_ordinary_module_until_pycolmap_is_used():
+    code = ("import inspect, pycolmap; assert pycolmap.__file__.startswith(%r); assert not hasattr(pycolmap, '__version__')\n"
+            "inspect.getmembers(pycolmap)\n"
+            "try:\n    pycolmap.Reconstruction\nexcept ImportError as err:\n    print(type(err).__name__, err)" % str(STANDIN))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(STANDIN)})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.startswith("Missing pycolmap is not installed on this machine")
