@@ -7,9 +7,11 @@
 #   2. the untrained TAEF2 refiner (pretrained autoencoder, zero UNet outputs);
 #   3. from it, the image-residual refiner (the identity at initialisation) trained on the training triplets with
 #      an L2 loss on 120 px crops (LPIPS and Gram terms off: with them it fell below its input renders);
-#   4. its evaluation on the held-out scenes (WORK/eval.json, eval.md, eval.png), and its weights in float16 in
-#      WORK/refiner/final: copy that folder to dualdiff3d_ns/refiner/weights/embedded/ to ship it.
-# Usage: TAEF2=DIR [WORK=outputs/embedded-refiner] [STEPS=1500] bash benchmarks/embedded_refiner.sh
+#   4. that refiner fine-tuned on the same triplets with a learning rate that decays (cosine from 1e-4, FINE_STEPS
+#      steps; the first stage's rate is constant);
+#   5. its evaluation on the held-out scenes (WORK/eval.json, eval.md, eval.png), and its weights in float16 in
+#      WORK/fine/final: copy that folder to dualdiff3d_ns/refiner/weights/embedded/ to ship it.
+# Usage: TAEF2=DIR [WORK=outputs/embedded-refiner] [STEPS=1500] [FINE_STEPS=500] bash benchmarks/embedded_refiner.sh
 # TAEF2 is the folder holding taef2_encoder.pth and taef2_decoder.pth (madebyollin/taesd, MIT licence). The
 # evaluation's LPIPS-alex needs its AlexNet backbone: offline, DUALDIFF3D_WEIGHTS_DIR names the folder holding
 # lpips_alexnet.npz, as in the README. A rerun reuses finished triplet runs. Measured times: docs/refiner.md.
@@ -17,6 +19,7 @@ set -euo pipefail
 TAEF2=${TAEF2:?set TAEF2 to the folder holding taef2_encoder.pth and taef2_decoder.pth}
 WORK=${WORK:-outputs/embedded-refiner}
 STEPS=${STEPS:-1500}
+FINE_STEPS=${FINE_STEPS:-500}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # one thread per job: two jobs fill two cores
 PRESET=sample-scene
 ITERATIONS=$(python3 -c "from dualdiff3d_ns.presets import preset_overrides as p
@@ -50,6 +53,11 @@ dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/refiner" -
   --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --max-steps "$STEPS" --steps-per-save 500 \
   --steps-per-image 0 --final-dtype float16
 echo "embedded_refiner.sh: refiner trained, $(( $(date +%s) - start )) s in all"
-dualdiff3d-eval-refiner --triplets "$WORK/held-out" --refiners embedded="$WORK/refiner/final" \
-  --out-json "$WORK/eval.json" --out-md "$WORK/eval.md" --grid "$WORK/eval.png"
-echo "embedded_refiner.sh: done in $(( $(date +%s) - start )) s; weights: $WORK/refiner/final"
+dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/fine" --init-weights "$WORK/refiner/final" \
+  --image-residual True --mode dualdiff --lr 1e-4 --lr-schedule cosine --skip-lr-scale 10 --batch-size 8 \
+  --crop-size 120 --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --max-steps "$FINE_STEPS" \
+  --steps-per-save 250 --steps-per-image 0 --final-dtype float16
+echo "embedded_refiner.sh: refiner fine-tuned, $(( $(date +%s) - start )) s in all"
+dualdiff3d-eval-refiner --triplets "$WORK/held-out" --refiners first-stage="$WORK/refiner/final" \
+  embedded="$WORK/fine/final" --out-json "$WORK/eval.json" --out-md "$WORK/eval.md" --grid "$WORK/eval.png"
+echo "embedded_refiner.sh: done in $(( $(date +%s) - start )) s; weights: $WORK/fine/final"
