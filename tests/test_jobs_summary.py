@@ -3,7 +3,7 @@
 import json
 from pathlib import Path
 
-from dualdiff3d_ns.jobs.summary import summary_lines
+from dualdiff3d_ns.jobs.summary import TITLE_CHARS_PER_INCH, summary_lines, wrapped_title
 
 METRICS = {"psnr": 37.85, "ssim": 0.986, "lpips": 0.004}
 DEMO = Path(__file__).resolve().parents[1] / "docs" / "experiments" / "2026-12-21-sample-demo-rro_summary.json"
@@ -34,3 +34,18 @@ def test_a_twin_kept_by_a_loss_bound_names_psnr_and_lpips():
     title = summary_lines(METRICS, rro)
     assert "validation PSNR 17.55 / LPIPS 0.361 vs the loop's 17.32 / LPIPS 0.313 on held-out views" in title
     assert "ends as plain 3DGS" in title
+
+
+def test_a_long_title_is_wrapped_to_the_figure_width_and_keeps_every_word():
+    """The demo's plain-twin line is about 240 characters: drawn as one line it ran off both edges of the picture."""
+    twin = {"kept": "plain twin", "twin_score": 37.78, "rro_score": 36.26, "twin_psnr": 37.82, "rro_psnr": 36.34,
+            "twin_lpips": 0.0041, "rro_lpips": 0.0083}
+    rro = {"rounds": 3, "accepted_views": 12, "rejected_views": 0, "rollbacks": 0,
+           "final_guard": {"kept": "final", "best_step": 280, "final_score": 36.26, "best_score": 35.82,
+                           "views": "held-out", "plain_twin": twin}}
+    text = "outputs/sample/dualdiff3d/demo\n" + summary_lines(METRICS, rro)
+    width = 9.6  # inches: the picture of a run with a pseudo-view row (three columns of 3.2 in)
+    title = wrapped_title(text, width)
+    assert max(len(line) for line in text.splitlines()) > TITLE_CHARS_PER_INCH * width  # this one needs wrapping
+    assert all(len(line) <= TITLE_CHARS_PER_INCH * width for line in title.splitlines())
+    assert title.split() == text.split() and len(title.splitlines()) > len(text.splitlines())

@@ -15,6 +15,7 @@ import io
 import json
 import math
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any, Dict, Optional, Sequence
 
@@ -70,6 +71,16 @@ def summary_lines(metrics: Dict[str, Any], rro: Optional[Dict[str, Any]]) -> str
     return text
 
 
+TITLE_CHARS_PER_INCH = 16
+"""Title characters per inch of figure width at its 8 pt font: longer lines are wrapped, not cut at the edges."""
+
+
+def wrapped_title(text: str, width_inches: float) -> str:
+    """`text` with every line wrapped to fit a figure `width_inches` wide."""
+    chars = max(20, int(TITLE_CHARS_PER_INCH * width_inches))
+    return "\n".join(textwrap.fill(line, width=chars) for line in text.splitlines())
+
+
 def write_summary(run_dir: Path, eval_json: Path, renders: Path, out: Path, test_view: int = 0) -> Path:
     plt = pyplot()
     from PIL import Image
@@ -103,7 +114,7 @@ def write_summary(run_dir: Path, eval_json: Path, renders: Path, out: Path, test
             if image is not None:
                 ax.imshow(image)
             ax.set_xlabel(caption, fontsize=8)
-    fig.suptitle(f"{run_dir}\n{summary_lines(metrics, rro)}", fontsize=8)
+    fig.suptitle(wrapped_title(f"{run_dir}\n{summary_lines(metrics, rro)}", fig.get_figwidth()), fontsize=8)
     return save_figure(fig, out)
 
 
