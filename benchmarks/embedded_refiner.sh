@@ -7,8 +7,8 @@
 #   2. the untrained TAEF2 refiner (pretrained autoencoder, zero UNet outputs);
 #   3. from it, the image-residual refiner (the identity at initialisation) trained on the training triplets with
 #      an L2 loss on 120 px crops (LPIPS and Gram terms off: with them it fell below its input renders);
-#   4. that refiner fine-tuned on the same triplets with a learning rate that decays (cosine from 1e-4, FINE_STEPS
-#      steps; the first stage's rate is constant);
+#   4. that refiner fine-tuned on the same triplets with a learning rate that decays (cosine from 1e-4 to 1e-5,
+#      FINE_STEPS steps; the first stage's rate is constant);
 #   5. its evaluation on the held-out scenes (WORK/eval.json, eval.md, eval.png), and its weights in float16 in
 #      WORK/fine/final: copy that folder to dualdiff3d_ns/refiner/weights/embedded/ to ship it.
 # Usage: TAEF2=DIR [WORK=outputs/embedded-refiner] [STEPS=1500] [FINE_STEPS=500] bash benchmarks/embedded_refiner.sh
@@ -54,8 +54,8 @@ dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/refiner" -
   --steps-per-image 0 --final-dtype float16
 echo "embedded_refiner.sh: refiner trained, $(( $(date +%s) - start )) s in all"
 dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/fine" --init-weights "$WORK/refiner/final" \
-  --image-residual True --mode dualdiff --lr 1e-4 --lr-schedule cosine --skip-lr-scale 10 --batch-size 8 \
-  --crop-size 120 --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --max-steps "$FINE_STEPS" \
+  --image-residual True --mode dualdiff --lr 1e-4 --lr-schedule cosine --lr-final-ratio 0.1 --skip-lr-scale 10 \
+  --batch-size 8 --crop-size 120 --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --max-steps "$FINE_STEPS" \
   --steps-per-save 250 --steps-per-image 0 --final-dtype float16
 echo "embedded_refiner.sh: refiner fine-tuned, $(( $(date +%s) - start )) s in all"
 dualdiff3d-eval-refiner --triplets "$WORK/held-out" --refiners first-stage="$WORK/refiner/final" \

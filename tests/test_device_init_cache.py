@@ -18,6 +18,7 @@ from benchmarks import device_init_cache as dic
 from dualdiff3d_ns.data.triangulate import kept_subset
 from dualdiff3d_ns.jobs.benchmarks import plan
 from dualdiff3d_ns.jobs.benchmarks.schema import BenchmarkError
+from tests.conftest import HANG_S
 
 KEEP = 300
 STANDIN = Path(__file__).resolve().parents[1] / "benchmarks" / "pycolmap_standin"
@@ -61,7 +62,7 @@ def test_the_cut_entries_hold_the_points_the_model_keeps_and_are_read_by_content
     (p, _), = [t for t in todo if t[0].run.method == "teacher"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(STANDIN), os.environ.get("PYTHONPATH")]))}
     cmd = plan.train_command(dic.one_iteration(p, out), dataclasses.replace(settings, runs_dir=tmp_path / "runs"))
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=HANG_S)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     (split,) = (tmp_path / "runs").glob("*/*/*/sparse_split.json")
     assert json.loads(split.read_text())["initialisation"]["cache"] == "hit"
@@ -69,16 +70,25 @@ def test_the_cut_entries_hold_the_points_the_model_keeps_and_are_read_by_content
     # Pointed at an empty cache, the same run needs pycolmap and stops with the stand-in's line, which says what to do.
     cmd = plan.train_command(dic.one_iteration(p, tmp_path / "empty"),
                              dataclasses.replace(settings, runs_dir=tmp_path / "runs-miss"))
-    missed = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    missed = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=HANG_S)
     assert missed.returncode != 0
     assert "pycolmap is not installed on this machine: carry the triangulation cache" in missed.stdout + missed.stderr
 
 
 def test_the_pycolmap_stand_in_is_an_ordinary_module_until_pycolmap_is_used():
-    code = ("import inspect, pycolmap; assert pycolmap.__file__.startswith(%r); assert not hasattr(pycolmap, '__version__')\n"
-            "inspect.getmembers(pycolmap)\n"
-            "try:\n    pycolmap.Reconstruction\nexcept ImportError as err:\n    print(type(err).__name__, err)" % str(STANDIN))
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+    code = "\n".join([
+        "import pycolmap",
+        f"assert pycolmap.__file__.startswith({str(STANDIN)!r})",
+        "assert not hasattr(pycolmap, '__version__') and not hasattr(pycolmap, '_repr_html_')",
+        "for use in ('pycolmap.Reconstruction', 'from pycolmap import Reconstruction'):",
+        "    try:",
+        "        exec(use)",
+        "    except ImportError as err:",
+        "        print(type(err).__name__, err)",
+    ])
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S,
                           env={**os.environ, "PYTHONPATH": str(STANDIN)})
     assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.startswith("Missing pycolmap is not installed on this machine")
+    lines = done.stdout.splitlines()
+    assert len(lines) == 2
+    assert all(line.startswith("Missing pycolmap is not installed on this machine") for line in lines)

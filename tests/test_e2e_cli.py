@@ -38,7 +38,8 @@ SAMPLE_FLAGS = [*cli_flags(preset_overrides("sample-scene", under="pipeline.mode
 SAMPLE_SPLIT = cli_flags(preset_overrides("sample-scene"), under="pipeline.datamanager.dataparser")  # after llff-data
 EMBEDDED_MARGIN_DB = 0.3
 """What the embedded refiner must add to the renders of the sample scene's unseen views (measured on the dev VM,
-2026-12-25, with the fine-tuned refiner: 31.45 -> 32.37 dB over 5 views, LPIPS 0.0222 -> 0.0190)."""
+2026-12-25, with the fine-tuned refiner, this test's own print under pytest -s: 31.45 -> 32.37 dB over 5 views,
+LPIPS 0.0222 -> 0.0190)."""
 FERN_MARGIN_DB = 3.0
 """What 30 iterations on fern's 3 views must gain over the training views' mean colour on its test views (measured:
 16.63 dB against 12.10 dB)."""

@@ -11,7 +11,7 @@ class Missing(ImportError):
 
 
 def __getattr__(name: str):
-    if name.startswith("__"):  # dunder lookups (hasattr, inspect, pickle) see an ordinary module
+    if name.startswith("_"):  # private and dunder probes (__version__, _repr_html_) find nothing, as on any module
         raise AttributeError(name)
     raise Missing("pycolmap is not installed on this machine: carry the triangulation cache of these views "
                   "(benchmarks/device_init_cache.py) and pass --set pipeline.model.triangulation.cache_dir=DIR")
