@@ -38,11 +38,7 @@ def test_a_twin_kept_by_a_loss_bound_names_psnr_and_lpips():
 
 def test_a_long_title_is_wrapped_to_the_figure_width_and_keeps_every_word():
     """The demo's plain-twin line is about 240 characters: drawn as one line it ran off both edges of the picture."""
-    twin = {"kept": "plain twin", "twin_score": 37.78, "rro_score": 36.26, "twin_psnr": 37.82, "rro_psnr": 36.34,
-            "twin_lpips": 0.0041, "rro_lpips": 0.0083}
-    rro = {"rounds": 3, "accepted_views": 12, "rejected_views": 0, "rollbacks": 0,
-           "final_guard": {"kept": "final", "best_step": 280, "final_score": 36.26, "best_score": 35.82,
-                           "views": "held-out", "plain_twin": twin}}
+    rro = json.loads(DEMO.with_name("2026-12-25-sample-demo-rro_summary.json").read_text())  # the committed demo run
     text = "outputs/sample/dualdiff3d/demo\n" + summary_lines(METRICS, rro)
     width = 9.6  # inches: the picture of a run with a pseudo-view row (three columns of 3.2 in)
     title = wrapped_title(text, width)
