@@ -48,15 +48,14 @@ echo "embedded_refiner.sh: triplets in $(( $(date +%s) - start )) s"
 export OMP_NUM_THREADS=2
 dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/untrained" --size taef2 \
   --autoencoder-weights "$TAEF2" --max-steps 0
-dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/refiner" --init-weights "$WORK/untrained/final" \
-  --image-residual True --mode dualdiff --lr 3e-4 --skip-lr-scale 10 --batch-size 8 --crop-size 120 \
-  --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --max-steps "$STEPS" --steps-per-save 500 \
-  --steps-per-image 0 --final-dtype float16
+# Both stages: the image-residual refiner, an L2 loss on 120 px crops (LPIPS and Gram off), float16 weights.
+STAGE=(--triplets "$WORK/train" --image-residual True --mode dualdiff --skip-lr-scale 10 --batch-size 8 --crop-size 120
+  --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --steps-per-image 0 --final-dtype float16)
+dualdiff3d-train-refiner "${STAGE[@]}" --output-dir "$WORK/refiner" --init-weights "$WORK/untrained/final" \
+  --lr 3e-4 --max-steps "$STEPS" --steps-per-save 500
 echo "embedded_refiner.sh: refiner trained, $(( $(date +%s) - start )) s in all"
-dualdiff3d-train-refiner --triplets "$WORK/train" --output-dir "$WORK/fine" --init-weights "$WORK/refiner/final" \
-  --image-residual True --mode dualdiff --lr 1e-4 --lr-schedule cosine --lr-final-ratio 0.1 --skip-lr-scale 10 \
-  --batch-size 8 --crop-size 120 --loss.lambda-lpips 0 --loss.lambda-gram 0 --color-jitter 0.2 --max-steps "$FINE_STEPS" \
-  --steps-per-save 250 --steps-per-image 0 --final-dtype float16
+dualdiff3d-train-refiner "${STAGE[@]}" --output-dir "$WORK/fine" --init-weights "$WORK/refiner/final" \
+  --lr 1e-4 --lr-schedule cosine --lr-final-ratio 0.1 --max-steps "$FINE_STEPS" --steps-per-save 250
 echo "embedded_refiner.sh: refiner fine-tuned, $(( $(date +%s) - start )) s in all"
 dualdiff3d-eval-refiner --triplets "$WORK/held-out" --refiners first-stage="$WORK/refiner/final" \
   embedded="$WORK/fine/final" --out-json "$WORK/eval.json" --out-md "$WORK/eval.md" --grid "$WORK/eval.png"
