@@ -47,7 +47,14 @@ from dualdiff3d_ns.jobs.benchmarks.plan import (
     teacher_runs,
     train_command,
 )
-from dualdiff3d_ns.jobs.benchmarks.schema import INIT, NUM_RANDOM, RASTERIZER, TRIANGULATION, BenchmarkError
+from dualdiff3d_ns.jobs.benchmarks.schema import (
+    INIT,
+    NUM_RANDOM,
+    RASTERIZER,
+    TRIANGULATION,
+    TRIANGULATION_CACHE,
+    BenchmarkError,
+)
 from dualdiff3d_ns.jobs.benchmarks.sparse_view import build_parser, plan_from_args
 
 
@@ -88,7 +95,7 @@ def one_iteration(p: PlannedRun, cache_dir: Path) -> PlannedRun:
     """The run's own command for one CPU iteration that fills the full cache (the RRO loop off: no refiner loads)."""
     overrides = dict(p.overrides, max_num_iterations=1)
     overrides[RASTERIZER] = "torch"
-    overrides[f"{TRIANGULATION}.cache_dir"] = str(cache_dir)
+    overrides[TRIANGULATION_CACHE] = str(cache_dir)
     if any(k.startswith(RRO + ".") for k in overrides):
         overrides = {k: v for k, v in overrides.items() if not k.startswith(RRO + ".")}
         overrides[f"{RRO}.enabled"] = False

@@ -293,7 +293,7 @@ def test_a_teacher_fed_row_with_other_settings_gets_its_own_spec_and_quality_log
     other = plan.plan_run(row, ratio, cache)
     assert default.overrides[weights] == again.overrides[weights] and default.config_hash == again.config_hash
     assert default.overrides[weights] != other.overrides[weights] and default.config_hash != other.config_hash
-    carried = _settings(tmp_path, schedule=plan.Schedule(600), common={f"{schema.TRIANGULATION}.cache_dir": "/c"})
+    carried = _settings(tmp_path, schedule=plan.Schedule(600), common={schema.TRIANGULATION_CACHE: "/c"})
     assert plan.plan_run(row, carried, cache).config_hash == default.config_hash  # a carried init cache: same run
     teachers = [plan.plan_run(plan.Run(scene, 3, schema.TEACHER, 0), s, cache)
                 for s in (_settings(tmp_path, schedule=plan.Schedule(600)), ratio, carried)]

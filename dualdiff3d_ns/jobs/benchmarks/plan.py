@@ -30,6 +30,7 @@ from .schema import (
     RRO,
     TEACHER,
     TRIANGULATION,
+    TRIANGULATION_CACHE,
     BenchmarkError,
     BenchmarkMethod,
     init_variant,
@@ -361,7 +362,7 @@ def teacher_schedule(config: Any, schedule: Schedule, overrides: Mapping[str, An
     return out
 
 
-NOT_IDENTITY = (f"{TRIANGULATION}.cache_dir",)
+NOT_IDENTITY = (TRIANGULATION_CACHE,)
 """Overrides that change no result and so not a run's id: where init=triangulated caches its points (the cache is
 keyed by content), so that a run reading a carried cache on another machine (benchmarks/device_init_cache.py) keeps
 the id it has here."""
